@@ -1,0 +1,107 @@
+"""The one dataset interface every adaptor returns: a lazily read :class:`Sequence`."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from ..camera import Camera
+from ..errors import InputError
+from .io import read_image, read_point_cloud
+
+
+def parse_frame_selection(text: str | None) -> slice:
+    """``"start:stop:step"`` (any part optional, Python slice semantics) -> slice. ``None`` -> all."""
+    if text is None or text == "":
+        return slice(None)
+    parts = text.split(":")
+    if len(parts) > 3:
+        raise ValueError(f"frame selection '{text}' must look like start:stop:step")
+    try:
+        nums = [int(p) if p.strip() else None for p in parts]
+    except ValueError:
+        raise ValueError(f"frame selection '{text}' must hold integers, like 0:40:2") from None
+    if len(nums) == 1:  # a single number means "frames 0..n-1"
+        return slice(0, nums[0])
+    return slice(*nums)
+
+
+@dataclass(frozen=True)
+class Sequence:
+    """A driving sequence: N frames of image + LiDAR scan, a camera, poses and known extrinsics.
+
+    Images and scans are read on demand (``image(i)``, ``scan(i)``); nothing is cached here.
+
+    Attributes
+    ----------
+    name : human-readable name (``"kitti/05"``).
+    camera : intrinsics of the calibrated camera.
+    image_paths, scan_paths : one file per frame.
+    timestamps : (N,) seconds.
+    T_world_lidar : (N, 4, 4) LiDAR poses, or ``None`` when the dataset has none (run odometry).
+    pose_source : where the poses came from (``"poses/05.txt via Tr"``, ``"lidar odometry"``, ``"none"``).
+    T_cam_lidar_gt : (4, 4) ground-truth extrinsic when known.
+    T_cam_lidar_init : (4, 4) initial guess shipped with the data, when any.
+    frame_ids : (N,) original frame numbers (after selection).
+    """
+
+    name: str
+    camera: Camera
+    image_paths: tuple[Path, ...]
+    scan_paths: tuple[Path, ...]
+    timestamps: np.ndarray
+    T_world_lidar: np.ndarray | None = None
+    pose_source: str = "none"
+    T_cam_lidar_gt: np.ndarray | None = None
+    T_cam_lidar_init: np.ndarray | None = None
+    frame_ids: np.ndarray | None = None
+    scan_reader: Callable[[Path], np.ndarray] = field(default=read_point_cloud, repr=False)
+
+    def __post_init__(self) -> None:
+        n = len(self.image_paths)
+        if len(self.scan_paths) != n:
+            folder = self.scan_paths[0].parent if self.scan_paths else Path(self.name)
+            raise InputError(folder, f"{len(self.scan_paths)} scans but {n} images: frame counts differ")
+        if len(self.timestamps) != n:
+            raise InputError(Path(self.name), f"{len(self.timestamps)} timestamps but {n} frames")
+        if self.T_world_lidar is not None and len(self.T_world_lidar) != n:
+            raise InputError(Path(self.name), f"{len(self.T_world_lidar)} poses but {n} frames")
+        if self.frame_ids is None:
+            object.__setattr__(self, "frame_ids", np.arange(n))
+
+    def __len__(self) -> int:
+        return len(self.image_paths)
+
+    def image(self, i: int) -> np.ndarray:
+        """RGB uint8 image (H, W, 3) of frame ``i``, checked against the camera size."""
+        return read_image(self.image_paths[i], self.camera.shape)
+
+    def scan(self, i: int) -> np.ndarray:
+        """(M, 4) float32 scan of frame ``i`` in the LiDAR frame: x, y, z (m), intensity."""
+        return self.scan_reader(self.scan_paths[i])
+
+    @property
+    def has_poses(self) -> bool:
+        return self.T_world_lidar is not None
+
+    def select(self, frames: slice | str | None) -> "Sequence":
+        """A sub-sequence (``slice`` or ``"start:stop:step"``); poses and ids follow."""
+        if not isinstance(frames, slice):
+            frames = parse_frame_selection(frames)
+        idx = np.arange(len(self))[frames]
+        if len(idx) == 0:
+            raise InputError(Path(self.name), f"frame selection {frames} leaves no frames of {len(self)}")
+        return replace(
+            self,
+            image_paths=tuple(self.image_paths[i] for i in idx),
+            scan_paths=tuple(self.scan_paths[i] for i in idx),
+            timestamps=np.asarray(self.timestamps)[idx],
+            T_world_lidar=None if self.T_world_lidar is None else self.T_world_lidar[idx],
+            frame_ids=np.asarray(self.frame_ids)[idx],
+        )
+
+    def with_poses(self, T_world_lidar: np.ndarray, source: str) -> "Sequence":
+        """The same sequence with poses (N, 4, 4) from ``source`` (e.g. LiDAR odometry)."""
+        return replace(self, T_world_lidar=np.asarray(T_world_lidar, dtype=float), pose_source=source)

@@ -1,0 +1,27 @@
+"""Shared fixtures: the real KITTI sample (from LSQ_CALIB_KITTI_SAMPLE) and seeded RNGs."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+KITTI_SAMPLE_ENV = "LSQ_CALIB_KITTI_SAMPLE"
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(12345)
+
+
+@pytest.fixture(scope="session")
+def kitti_sample() -> Path:
+    """Root of the shared real KITTI sample (holds ``sequences/00``); skips when absent."""
+    root = os.environ.get(KITTI_SAMPLE_ENV)
+    if not root:
+        pytest.skip(f"real KITTI sample not configured: set {KITTI_SAMPLE_ENV} to the kitti_raw_2011_09_26_0060 folder")
+    path = Path(root)
+    if not (path / "sequences" / "00" / "calib.txt").is_file():
+        pytest.skip(f"{KITTI_SAMPLE_ENV}={root} does not hold sequences/00/calib.txt")
+    return path
