@@ -1,0 +1,78 @@
+"""Open any dataset by kind: ``open_dataset("kitti", root=..., seq=5)``.
+
+``DATASETS`` maps a kind to an opener, a callable taking the keyword arguments of
+:func:`open_dataset` (``root, seq, camera, frames, path``) and returning a
+:class:`~lsq_calib.datasets.base.Sequence`. An opener uses the arguments it needs, raises
+:class:`~lsq_calib.errors.ConfigError` when one it needs is missing, and ignores the rest.
+A new kind is one line::
+
+    DATASETS["synthetic"] = open_synthetic
+
+Kinds here:
+
+* ``"kitti"``: KITTI odometry; ``root`` (default: ``$KITTI_ODOMETRY_ROOT``), ``seq``, ``camera``.
+* ``"kitti-raw"``: KITTI raw synced drive; ``path`` = the drive folder, ``root`` = optional
+  calibration folder (default: the drive folder or its parent), ``camera``.
+* ``"folder"``: the generic folder format of :mod:`lsq_calib.datasets.folder`; ``path``.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable
+
+from ..errors import ConfigError
+from .base import Sequence
+from .folder import load_folder
+from .kitti import kitti_root_from_env, load_kitti_odometry
+from .kitti_raw import load_kitti_raw
+
+DatasetOpener = Callable[..., Sequence]
+
+
+def _open_kitti(*, root: str | Path | None, seq: int | str | None, camera: str, frames: Any, **_: Any) -> Sequence:
+    if seq is None:
+        raise ConfigError("dataset 'kitti' needs a sequence number (seq, e.g. 0 or 5)")
+    return load_kitti_odometry(root if root is not None else kitti_root_from_env(), seq, camera=camera, frames=frames)
+
+
+def _open_kitti_raw(*, root: str | Path | None, path: str | Path | None, camera: str, frames: Any, **_: Any) -> Sequence:
+    if path is None:
+        raise ConfigError("dataset 'kitti-raw' needs path: the ..._drive_XXXX_sync folder")
+    return load_kitti_raw(path, calib_dir=root, camera=camera, frames=frames)
+
+
+def _open_folder(*, path: str | Path | None, frames: Any, **_: Any) -> Sequence:
+    if path is None:
+        raise ConfigError("dataset 'folder' needs path: the folder holding images/, scans/ and intrinsics.yaml")
+    return load_folder(path, frames=frames)
+
+
+DATASETS: dict[str, DatasetOpener] = {
+    "kitti": _open_kitti,
+    "kitti-raw": _open_kitti_raw,
+    "folder": _open_folder,
+}
+
+
+def open_dataset(
+    kind: str,
+    *,
+    root: str | Path | None = None,
+    seq: int | str | None = None,
+    camera: str = "cam2",
+    frames: slice | str | None = None,
+    path: str | Path | None = None,
+) -> Sequence:
+    """Open a dataset of a registered ``kind`` (see ``DATASETS``).
+
+    Raises
+    ------
+    ConfigError
+        Unknown kind or a missing argument the kind needs.
+    InputError
+        From the adaptor, naming the file or folder at fault.
+    """
+    opener = DATASETS.get(kind)
+    if opener is None:
+        raise ConfigError(f"unknown dataset kind '{kind}': choose one of {', '.join(sorted(DATASETS))}")
+    return opener(root=root, seq=seq, camera=camera, frames=frames, path=path)
