@@ -39,7 +39,6 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import ConfigError, InputError
-from ..geometry import se3_inverse
 from .base import Sequence
 from .io import read_key_value_file, read_poses_txt, read_velodyne_bin, require_matrix
 
@@ -156,9 +155,13 @@ def check_stems(image_paths: list[Path], scan_paths: list[Path], folder: Path) -
 
 
 def anchor_first(T_world_lidar: np.ndarray) -> np.ndarray:
-    """Re-express poses (N, 4, 4) in the frame of the first one: ``inv(T[0]) @ T[t]`` (first = I)."""
+    """Re-express poses (N, 4, 4) in the frame of the first one: ``inv(T[0]) @ T[t]`` (first = I).
+
+    A general inverse, not :func:`~lsq_calib.geometry.se3_inverse`: KITTI's ``Tr`` is orthonormal
+    only to about 5e-8, and the first pose should come out as the identity to rounding.
+    """
     T_world_lidar = np.asarray(T_world_lidar, dtype=float)
-    return se3_inverse(T_world_lidar[0]) @ T_world_lidar
+    return np.linalg.inv(T_world_lidar[0]) @ T_world_lidar
 
 
 def load_kitti_odometry(

@@ -28,7 +28,7 @@ Poses (optional)
 From ``oxts/data`` as in the KITTI devkit (``convertOxtsToPose``): Mercator projection with
 scale ``cos(lat_0)`` and earth radius 6378137 m, ``R = Rz(yaw) Ry(pitch) Rx(roll)``, giving
 ``T_world_imu[t]``; then ``T_world_lidar[t] = T_world_imu[t] @ inv(T_velo_imu)`` re-anchored so
-the first loaded frame is identity. ``pose_source`` says ``"oxts (GPS/IMU) via calib_imu_to_velo.txt"``.
+the first loaded frame is identity (world = LiDAR frame of that frame). ``pose_source`` says ``"oxts (GPS/IMU) via calib_imu_to_velo.txt"``.
 Without ``oxts/`` (or without ``calib_imu_to_velo.txt``) the sequence has no poses.
 """
 from __future__ import annotations
@@ -218,7 +218,11 @@ def load_kitti_raw(
         else:
             imu = read_key_value_file(imu_path)
             T_velo_imu = se3_from_rt(require_matrix(imu, "R", (3, 3), imu_path), require_matrix(imu, "T", (3,), imu_path))
-            T_world_lidar = oxts_to_T_world_imu(read_oxts(oxts_dir, n)) @ se3_inverse(T_velo_imu)
+            T_world_imu = oxts_to_T_world_imu(read_oxts(oxts_dir, n))
+            # Move to the first IMU frame while the rotations are still exactly orthonormal: the
+            # Mercator coordinates are ~1e6 m and a general inverse would lose ~1e-10 m there.
+            T_imu0_imu = se3_inverse(T_world_imu[0]) @ T_world_imu
+            T_world_lidar = T_velo_imu @ T_imu0_imu @ np.linalg.inv(T_velo_imu)
             pose_source = "oxts (GPS/IMU) via calib_imu_to_velo.txt"
 
     sequence = Sequence(
