@@ -193,4 +193,6 @@ def test_registry_errors_and_extension(monkeypatch: pytest.MonkeyPatch, tmp_path
 
     monkeypatch.setitem(DATASETS, "fake", fake_opener)  # one line extends the registry
     assert open_dataset("fake", seq=3, frames="0:2") == "a sequence"
-    assert seen == {"root": None, "seq": 3, "camera": "cam2", "frames": "0:2", "path": None}
+    assert seen == {"root": None, "seq": 3, "camera": "cam2", "frames": slice(0, 2), "path": None}
+    with pytest.raises(ConfigError, match="integers"):
+        open_dataset("fake", frames="a:b")

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from ..errors import ConfigError
-from .base import Sequence
+from .base import Sequence, parse_frame_selection
 from .folder import load_folder
 from .kitti import kitti_root_from_env, load_kitti_odometry
 from .kitti_raw import load_kitti_raw
@@ -68,11 +68,16 @@ def open_dataset(
     Raises
     ------
     ConfigError
-        Unknown kind or a missing argument the kind needs.
+        Unknown kind, a malformed ``frames`` string, or a missing argument the kind needs.
     InputError
         From the adaptor, naming the file or folder at fault.
     """
     opener = DATASETS.get(kind)
     if opener is None:
         raise ConfigError(f"unknown dataset kind '{kind}': choose one of {', '.join(sorted(DATASETS))}")
+    if isinstance(frames, str):
+        try:
+            frames = parse_frame_selection(frames)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
     return opener(root=root, seq=seq, camera=camera, frames=frames, path=path)
