@@ -1,0 +1,491 @@
+"""Block Levenberg-Marquardt: scipy.optimize.least_squares as oracle, Schur step, stopping rules."""
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from scipy.optimize import least_squares
+
+from lsq_calib.errors import ConfigError, DivergedError
+from lsq_calib.geometry import is_rigid, se3_exp, se3_from_rt, so3_exp, transform_points
+from lsq_calib.solver import (
+    SE3,
+    STATUS_MESSAGES,
+    FunctionBlock,
+    ParameterBlock,
+    ResidualBlock,
+    SolverOptions,
+    Term,
+    factorize_spd,
+    solve,
+)
+
+TIGHT = SolverOptions(ftol=1e-15, xtol=1e-15, gtol=1e-14, max_iterations=500)
+SCIPY_TIGHT = dict(ftol=1e-15, xtol=1e-15, gtol=1e-15, max_nfev=5000)
+
+
+# ---------------------------------------------------------------------------------------------
+# Problems
+# ---------------------------------------------------------------------------------------------
+def curve_problem(rng: np.random.Generator, n_outliers: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """y = a0 exp(k0 t) + a1 sin(k1 t) + noise (+ gross outliers)."""
+    t = np.linspace(0.0, 6.0, 80)
+    y = 2.0 * np.exp(-0.6 * t) + 0.7 * np.sin(1.7 * t) + 0.03 * rng.standard_normal(t.size)
+    if n_outliers:
+        idx = rng.choice(t.size, n_outliers, replace=False)
+        y[idx] += rng.choice([-1, 1], n_outliers) * rng.uniform(1.0, 3.0, n_outliers)
+    return t, y
+
+
+def curve_block(t: np.ndarray, y: np.ndarray) -> FunctionBlock:
+    """Residual ``model(a, k) - y`` with amplitudes ``a`` (2,) and rates ``k`` (2,) as two blocks."""
+
+    def fun(v: Mapping[str, np.ndarray]) -> np.ndarray:
+        a, k = v["a"], v["k"]
+        return a[0] * np.exp(k[0] * t) + a[1] * np.sin(k[1] * t) - y
+
+    def jac(v: Mapping[str, np.ndarray], active: set[str]) -> dict[str, np.ndarray]:
+        a, k = v["a"], v["k"]
+        out = {}
+        if "a" in active:
+            out["a"] = np.column_stack([np.exp(k[0] * t), np.sin(k[1] * t)])
+        if "k" in active:
+            out["k"] = np.column_stack([a[0] * t * np.exp(k[0] * t), a[1] * t * np.cos(k[1] * t)])
+        return out
+
+    return FunctionBlock(("a", "k"), fun, jac)
+
+
+def curve_scipy(t: np.ndarray, y: np.ndarray, w: np.ndarray | float = 1.0):
+    def f(p: np.ndarray) -> np.ndarray:
+        return w * (p[0] * np.exp(p[2] * t) + p[1] * np.sin(p[3] * t) - y)
+
+    def j(p: np.ndarray) -> np.ndarray:
+        cols = [np.exp(p[2] * t), np.sin(p[3] * t), p[0] * t * np.exp(p[2] * t), p[1] * t * np.cos(p[3] * t)]
+        return np.column_stack(cols) * np.broadcast_to(w, t.shape)[:, None]
+
+    return f, j
+
+
+def rosenbrock_block(n: int) -> FunctionBlock:
+    """Chained Rosenbrock: r = [10 (x_{i+1} - x_i^2), 1 - x_i], minimum at all ones."""
+
+    def fun(v: Mapping[str, np.ndarray]) -> np.ndarray:
+        x = v["x"]
+        return np.concatenate([10.0 * (x[1:] - x[:-1] ** 2), 1.0 - x[:-1]])
+
+    def jac(v: Mapping[str, np.ndarray], active: set[str]) -> dict[str, np.ndarray]:
+        x = v["x"]
+        J = np.zeros((2 * (n - 1), n))
+        i = np.arange(n - 1)
+        J[i, i] = -20.0 * x[:-1]
+        J[i, i + 1] = 10.0
+        J[n - 1 + i, i] = -1.0
+        return {"x": J}
+
+    return FunctionBlock(("x",), fun, jac)
+
+
+class PointAlignment:
+    """Residual ``T_b_a @ p_a + offset - q_b`` (3N,) for an SE(3) block and a Euclidean offset."""
+
+    def __init__(self, p_a: np.ndarray, q_b: np.ndarray) -> None:
+        self.p_a, self.q_b = p_a, q_b
+        self.parameter_names = ("T_b_a", "offset")
+
+    def evaluate(self, values: Mapping[str, np.ndarray], want_jacobians: bool, active: set[str]):
+        p_b, J_pose = transform_points(values["T_b_a"], self.p_a, with_jacobian=True)
+        r = (p_b + values["offset"] - self.q_b).ravel()
+        jac = {}
+        if want_jacobians:
+            if "T_b_a" in active:
+                jac["T_b_a"] = J_pose.reshape(-1, 6)
+            if "offset" in active:
+                jac["offset"] = sp.csr_array(np.tile(np.eye(3), (len(self.p_a), 1)))
+        return r, jac
+
+
+def kabsch(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """T minimising sum |T p - q|^2 (Umeyama without scale)."""
+    pc, qc = p.mean(0), q.mean(0)
+    U, _, Vt = np.linalg.svd((q - qc).T @ (p - pc))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ D @ Vt
+    return se3_from_rt(R, qc - R @ pc)
+
+
+class ArrowBlock:
+    """Pose-plus-appearance toy: ``r_i = c[cols_i] . a_i + n_i . (T p_i) - y_i``.
+
+    ``cols`` (m, k) are the appearance parameters residual i touches: one group of k for a
+    block-diagonal appearance block, overlapping windows for a coupled one.
+    """
+
+    def __init__(self, p: np.ndarray, n: np.ndarray, a: np.ndarray, cols: np.ndarray, y: np.ndarray, n_app: int):
+        self.p, self.n, self.a, self.cols, self.y, self.n_app = p, n, a, cols, y, n_app
+        self.parameter_names = ("T", "c")
+        m, k = cols.shape
+        self._indptr = np.arange(0, m * k + 1, k)
+
+    def evaluate(self, values: Mapping[str, np.ndarray], want_jacobians: bool, active: set[str]):
+        c = values["c"]
+        p_t, J_p = transform_points(values["T"], self.p, with_jacobian=want_jacobians and "T" in active) if (
+            want_jacobians and "T" in active
+        ) else (transform_points(values["T"], self.p), None)
+        r = np.einsum("ij,ij->i", c[self.cols], self.a) + np.einsum("ij,ij->i", self.n, p_t) - self.y
+        jac = {}
+        if want_jacobians:
+            if "T" in active:
+                jac["T"] = np.einsum("ij,ijk->ik", self.n, J_p)
+            if "c" in active:
+                m = len(self.y)
+                jac["c"] = sp.csr_array((self.a.ravel(), self.cols.ravel(), self._indptr), shape=(m, self.n_app))
+        return r, jac
+
+
+def arrow_problem(rng: np.random.Generator, m: int, n_app: int, k: int = 10, coupled: bool = False, noise: float = 0.01):
+    p = rng.uniform(-5, 5, (m, 3)) + np.array([0, 0, 10.0])
+    nrm = rng.standard_normal((m, 3))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    a = rng.uniform(0.5, 1.5, (m, k))
+    if coupled:
+        start = rng.integers(0, n_app - k, m)
+        cols = start[:, None] + np.arange(k)[None, :]
+    else:
+        groups = rng.integers(0, n_app // k, m)
+        cols = groups[:, None] * k + np.arange(k)[None, :]
+    T_true = se3_exp(np.array([0.1, -0.05, 0.2, 0.02, -0.03, 0.01]))
+    c_true = rng.uniform(0, 1, n_app)
+    y = np.einsum("ij,ij->i", c_true[cols], a) + np.einsum("ij,ij->i", nrm, transform_points(T_true, p))
+    y += noise * rng.standard_normal(m)
+    return ArrowBlock(p, nrm, a, cols, y, n_app), T_true, c_true
+
+
+# ---------------------------------------------------------------------------------------------
+# Agreement with scipy
+# ---------------------------------------------------------------------------------------------
+def test_function_block_satisfies_protocol() -> None:
+    t, y = curve_problem(np.random.default_rng(0))
+    assert isinstance(curve_block(t, y), ResidualBlock)
+
+
+def test_curve_fit_matches_scipy(rng: np.random.Generator) -> None:
+    t, y = curve_problem(rng)
+    x0 = {"a": np.array([1.0, 1.0]), "k": np.array([-0.3, 1.5])}
+    res = solve([Term(curve_block(t, y))], x0, ["a", "k"], TIGHT)
+    f, j = curve_scipy(t, y)
+    ref = least_squares(f, np.r_[x0["a"], x0["k"]], jac=j, method="lm", **SCIPY_TIGHT)
+    np.testing.assert_allclose(np.r_[res.values["a"], res.values["k"]], ref.x, rtol=1e-6)
+    assert res.cost == pytest.approx(ref.cost, rel=1e-9)
+    assert res.success
+    # Cost never increases over accepted steps.
+    assert np.all(np.diff(res.cost_history) <= 0)
+    assert len(res.cost_history) == 1 + sum(r.accepted for r in res.iterations)
+    assert res.n_iterations == len(res.iterations)
+
+
+def test_curve_fit_with_block_held_fixed(rng: np.random.Generator) -> None:
+    t, y = curve_problem(rng)
+    k_fixed = np.array([-0.55, 1.65])
+    x0 = {"a": np.array([1.0, 1.0]), "k": k_fixed}
+    res = solve([Term(curve_block(t, y))], x0, ["a"], TIGHT)
+    assert res.values["k"] is k_fixed  # untouched object
+    np.testing.assert_array_equal(res.values["k"], np.array([-0.55, 1.65]))
+    assert res.optimized == ("a",)
+    assert res.information.H.shape == (2, 2)
+
+    def f(a: np.ndarray) -> np.ndarray:
+        return a[0] * np.exp(k_fixed[0] * t) + a[1] * np.sin(k_fixed[1] * t) - y
+
+    ref = least_squares(f, x0["a"], method="lm", **SCIPY_TIGHT)
+    np.testing.assert_allclose(res.values["a"], ref.x, rtol=1e-6)
+
+
+def test_per_residual_weights_match_scipy(rng: np.random.Generator) -> None:
+    t, y = curve_problem(rng)
+    w = rng.uniform(0.2, 3.0, t.size)
+    x0 = {"a": np.array([1.0, 1.0]), "k": np.array([-0.3, 1.5])}
+    res = solve([Term(curve_block(t, y), weight=w)], x0, ["a", "k"], TIGHT)
+    f, j = curve_scipy(t, y, w)
+    ref = least_squares(f, np.r_[x0["a"], x0["k"]], jac=j, method="lm", **SCIPY_TIGHT)
+    np.testing.assert_allclose(np.r_[res.values["a"], res.values["k"]], ref.x, rtol=1e-6)
+    np.testing.assert_array_equal(res.weights, w)
+
+
+@pytest.mark.parametrize("n", [2, 6])
+def test_rosenbrock_matches_scipy(n: int) -> None:
+    x0 = np.full(n, -1.2)
+    x0[1::2] = 1.0
+    res = solve([Term(rosenbrock_block(n))], {"x": x0}, ["x"], TIGHT)
+    block = rosenbrock_block(n)
+    ref = least_squares(
+        lambda x: block.fun({"x": x}), x0, jac=lambda x: block.jac({"x": x}, {"x"})["x"], method="trf", **SCIPY_TIGHT
+    )
+    np.testing.assert_allclose(res.values["x"], ref.x, rtol=1e-6)
+    np.testing.assert_allclose(res.values["x"], np.ones(n), rtol=1e-6)
+    assert res.cost < 1e-20
+
+
+@pytest.mark.parametrize("loss", ["huber", "cauchy", "soft_l1", "arctan"])
+def test_robust_losses_match_scipy(loss: str, rng: np.random.Generator) -> None:
+    t, y = curve_problem(rng, n_outliers=12)
+    sigma = 0.03
+    f_scale = 2.0  # in whitened units: 2 sigma
+    x0 = {"a": np.array([1.5, 0.5]), "k": np.array([-0.5, 1.6])}
+    res = solve([Term(curve_block(t, y), weight=1.0 / sigma, loss=loss, f_scale=f_scale)], x0, ["a", "k"], TIGHT)
+    f, j = curve_scipy(t, y, 1.0 / sigma)
+    ref = least_squares(f, np.r_[x0["a"], x0["k"]], jac=j, loss=loss, f_scale=f_scale, method="trf", **SCIPY_TIGHT)
+    np.testing.assert_allclose(np.r_[res.values["a"], res.values["k"]], ref.x, rtol=1e-6)
+    assert res.cost == pytest.approx(ref.cost, rel=1e-9)
+    # Outliers got small IRLS weights, inliers weights near 1.
+    z = (res.whitened_residuals / f_scale) ** 2
+    assert np.all(res.robust_weights[z > 25] < 0.25)
+    # And the robust fit is much closer to the truth than the plain one.
+    plain = solve([Term(curve_block(t, y), weight=1.0 / sigma)], x0, ["a", "k"], TIGHT)
+    truth = np.array([2.0, 0.7, -0.6, 1.7])
+    err_robust = np.linalg.norm(np.r_[res.values["a"], res.values["k"]] - truth)
+    err_plain = np.linalg.norm(np.r_[plain.values["a"], plain.values["k"]] - truth)
+    assert err_robust < 0.5 * err_plain
+
+
+def test_se3_alignment_matches_kabsch_with_fixed_offset(rng: np.random.Generator) -> None:
+    p_a = rng.uniform(-3, 3, (200, 3))
+    T_b_a_true = se3_exp(np.array([0.5, -1.0, 2.0, 0.4, -0.8, 1.2]))
+    offset = np.array([0.3, -0.2, 0.1])
+    q_b = transform_points(T_b_a_true, p_a) + offset + 0.01 * rng.standard_normal(p_a.shape)
+    block = PointAlignment(p_a, q_b)
+    values = {"T_b_a": ParameterBlock.se3("T_b_a", np.eye(4)), "offset": ParameterBlock("offset", offset)}
+    res = solve([Term(block, weight=100.0)], values, ["T_b_a"], TIGHT)
+    T_ref = kabsch(p_a, q_b - offset)
+    np.testing.assert_allclose(res.values["T_b_a"], T_ref, atol=1e-9)
+    assert is_rigid(res.values["T_b_a"])
+    assert res.values["offset"] is values["offset"].value
+    np.testing.assert_array_equal(res.values["offset"], [0.3, -0.2, 0.1])
+    assert res.blocks["offset"] is values["offset"]
+    assert res.blocks["T_b_a"].manifold is SE3
+    # Also optimising the offset: translation and offset are then not separable -> singular H;
+    # LM's damping still returns a finite answer whose residual equals the Kabsch one.
+    res_both = solve([Term(block, weight=100.0)], values, ["T_b_a", "offset"], SolverOptions(max_iterations=50))
+    assert np.all(np.isfinite(res_both.values["offset"]))
+    assert res_both.cost == pytest.approx(res.cost, rel=1e-6)
+
+
+def test_se3_block_is_rigid_and_sequence_input(rng: np.random.Generator) -> None:
+    p_a = rng.uniform(-3, 3, (50, 3))
+    T_true = se3_exp(np.array([0.1, 0.2, 0.3, 2.5, 0.1, -0.3]))  # large rotation from identity
+    q_b = transform_points(T_true, p_a)
+    blocks = [ParameterBlock.se3("T_b_a", np.eye(4)), ParameterBlock("offset", np.zeros(3))]
+    res = solve([Term(PointAlignment(p_a, q_b))], blocks, ["T_b_a"], TIGHT)
+    np.testing.assert_allclose(res.values["T_b_a"], T_true, atol=1e-9)
+    with pytest.raises(ConfigError, match="SE\\(3\\)"):
+        ParameterBlock.se3("bad", np.eye(3))
+
+
+# ---------------------------------------------------------------------------------------------
+# Schur complement and linear solvers
+# ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("coupled", [False, True])
+@pytest.mark.parametrize("linear_solver", ["auto", "splu", "cg", "dense"])
+def test_schur_step_equals_full_step(coupled: bool, linear_solver: str, rng: np.random.Generator) -> None:
+    block, T_true, c_true = arrow_problem(rng, m=3000, n_app=400, k=10, coupled=coupled)
+    x0 = {"T": ParameterBlock.se3("T", np.eye(4)), "c": ParameterBlock("c", np.full(400, 0.5))}
+    one = dict(max_iterations=1, ftol=0, xtol=0, gtol=0, linear_solver=linear_solver, cg_rtol=1e-14, dense_max_size=10)
+    full = solve([Term(block)], x0, ["T", "c"], SolverOptions(**one))
+    schur = solve([Term(block)], x0, ["T", "c"], SolverOptions(schur_block="T", **one))
+    assert full.iterations[0].accepted and schur.iterations[0].accepted
+    tol = 1e-7 if linear_solver == "cg" else 1e-10
+    np.testing.assert_allclose(schur.values["T"], full.values["T"], atol=tol)
+    np.testing.assert_allclose(schur.values["c"], full.values["c"], atol=tol)
+    assert schur.iterations[0].step_norm == pytest.approx(full.iterations[0].step_norm, rel=tol)
+
+
+def test_schur_solve_recovers_truth(rng: np.random.Generator) -> None:
+    block, T_true, c_true = arrow_problem(rng, m=20000, n_app=1000, k=10, noise=0.0)
+    x0 = {"T": ParameterBlock.se3("T", np.eye(4)), "c": ParameterBlock("c", np.full(1000, 0.5))}
+    res = solve([Term(block)], x0, ["T", "c"], SolverOptions(schur_block="T"))
+    assert res.success
+    np.testing.assert_allclose(res.values["T"], T_true, atol=1e-7)
+    np.testing.assert_allclose(res.values["c"], c_true, atol=1e-6)
+
+
+def test_factorize_spd_picks_structure(rng: np.random.Generator) -> None:
+    n = 300
+    d = rng.uniform(1, 2, n)
+    blocks = []
+    for _ in range(n // 3):
+        B = rng.standard_normal((3, 3))
+        blocks.append(B @ B.T + 3 * np.eye(3))
+    A_block = sp.block_diag(blocks, format="csr")
+    perm = rng.permutation(n)
+    A_perm = sp.csr_array(A_block)[perm][:, perm]  # block diagonal up to a permutation
+    M = sp.random_array((n, n), density=0.02, random_state=1)
+    A_general = sp.csr_array(M @ M.T + sp.eye_array(n) * 5)
+    B = rng.standard_normal((n, 4))
+    cases = [
+        (sp.diags_array(d, format="csr"), "auto", "diagonal"),
+        (A_perm, "auto", "block_diagonal"),
+        (A_general, "auto", "splu"),
+        (A_general, "cg", "cg"),
+        (A_general, "dense", "dense"),
+    ]
+    for A, method, kind in cases:
+        solve_fn, got = factorize_spd(A, method, dense_max_size=10, cg_rtol=1e-13)
+        assert got == kind
+        X = solve_fn(B)
+        np.testing.assert_allclose(A @ X, B, atol=1e-8)
+        x1 = solve_fn(B[:, 0])
+        np.testing.assert_allclose(A @ x1, B[:, 0], atol=1e-8)
+    with pytest.raises(np.linalg.LinAlgError):
+        factorize_spd(sp.diags_array(np.r_[1.0, 0.0, 2.0], format="csr"), "auto", dense_max_size=0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Stopping rules, status table, errors
+# ---------------------------------------------------------------------------------------------
+def linear_block(rng: np.random.Generator, m: int = 40, n: int = 3) -> FunctionBlock:
+    A = rng.standard_normal((m, n))
+    b = A @ np.arange(1.0, n + 1) + 0.1 * rng.standard_normal(m)
+    return FunctionBlock(("x",), lambda v: A @ v["x"] - b, lambda v, a: {"x": A})
+
+
+def test_status_table_is_scipys() -> None:
+    assert set(STATUS_MESSAGES) == {-1, 0, 1, 2, 3, 4}
+    for code in (1, 2, 3, 4):
+        assert STATUS_MESSAGES[code].startswith("`") or "Both" in STATUS_MESSAGES[code]
+
+
+def test_status_max_iterations() -> None:
+    res = solve([Term(rosenbrock_block(2))], {"x": np.array([-1.2, 1.0])}, ["x"], SolverOptions(max_iterations=3))
+    assert res.status == 0 and not res.success and res.n_iterations == 3
+    assert res.message == STATUS_MESSAGES[0]
+
+
+def test_status_gtol(rng: np.random.Generator) -> None:
+    res = solve([Term(linear_block(rng))], {"x": np.zeros(3)}, ["x"], SolverOptions(ftol=0, xtol=0, gtol=1e-9))
+    assert res.status == 1 and res.success
+    assert np.max(np.abs(res.information.g)) <= 1e-9
+
+
+def test_status_gtol_at_exact_start(rng: np.random.Generator) -> None:
+    A = rng.standard_normal((10, 2))
+    block = FunctionBlock(("x",), lambda v: A @ v["x"] - A @ np.ones(2), lambda v, a: {"x": A})
+    res = solve([Term(block)], {"x": np.ones(2)}, ["x"])
+    assert res.status == 1 and res.n_iterations == 0 and res.cost == 0.0
+
+
+def test_status_ftol(rng: np.random.Generator) -> None:
+    t, y = curve_problem(rng)
+    x0 = {"a": np.array([1.0, 1.0]), "k": np.array([-0.3, 1.5])}
+    res = solve([Term(curve_block(t, y))], x0, ["a", "k"], SolverOptions(ftol=1e-6, xtol=0, gtol=0))
+    assert res.status == 2
+    last = res.iterations[-1]
+    assert last.cost - last.trial_cost < 1e-6 * last.cost and last.ratio > 0.25
+
+
+def test_status_xtol(rng: np.random.Generator) -> None:
+    t, y = curve_problem(rng)
+    x0 = {"a": np.array([1.0, 1.0]), "k": np.array([-0.3, 1.5])}
+    res = solve([Term(curve_block(t, y))], x0, ["a", "k"], SolverOptions(ftol=0, xtol=1e-6, gtol=0))
+    assert res.status == 3
+    x = np.r_[res.values["a"], res.values["k"]]
+    assert res.iterations[-1].step_norm < 1e-6 * (1e-6 + np.linalg.norm(x) + 1.0)
+
+
+def test_status_ftol_and_xtol(rng: np.random.Generator) -> None:
+    t, y = curve_problem(rng)
+    f, j = curve_scipy(t, y)
+    p = least_squares(f, np.array([1.0, 1.0, -0.3, 1.5]), jac=j, method="lm").x
+    x0 = {"a": p[:2] * 1.001, "k": p[2:]}
+    res = solve([Term(curve_block(t, y))], x0, ["a", "k"], SolverOptions(ftol=1e-2, xtol=1e-2, gtol=0))
+    assert res.status == 4 and res.n_iterations == 1
+
+
+def test_diverged_on_nan_residuals() -> None:
+    block = FunctionBlock(("x",), lambda v: np.array([v["x"][0], np.nan]), lambda v, a: {"x": np.ones((2, 1))})
+    with pytest.raises(DivergedError, match="non-finite residual"):
+        solve([Term(block, name="broken")], {"x": np.zeros(1)}, ["x"])
+
+
+def test_diverged_on_nan_jacobian_and_trial_point() -> None:
+    block = FunctionBlock(("x",), lambda v: v["x"] - 1.0, lambda v, a: {"x": np.full((1, 1), np.nan)})
+    with pytest.raises(DivergedError, match="non-finite Jacobian"):
+        solve([Term(block)], {"x": np.zeros(1)}, ["x"])
+    # Residual defined only for x < 0.5; the first step jumps to x = 1.
+    sqrt_block = FunctionBlock(
+        ("x",),
+        lambda v: np.array([v["x"][0] - 1.0, np.sqrt(0.5 - v["x"][0]) * 1e-3]),
+        lambda v, a: {"x": np.array([[1.0], [-0.5e-3 / np.sqrt(0.5 - v["x"][0])]])},
+    )
+    with pytest.raises(DivergedError, match="trial point"):
+        solve([Term(sqrt_block)], {"x": np.zeros(1)}, ["x"], SolverOptions(initial_lambda=1e-12, lambda_min=1e-12))
+
+
+def test_improper_input_raises(rng: np.random.Generator) -> None:
+    block = linear_block(rng)
+    with pytest.raises(ConfigError, match="unknown parameter block"):
+        solve([Term(block)], {"x": np.zeros(3)}, ["y"])
+    with pytest.raises(ConfigError, match="empty"):
+        solve([Term(block)], {"x": np.zeros(3)}, [])
+    with pytest.raises(ConfigError, match="depends on unknown"):
+        solve([Term(block)], {"z": np.zeros(3)}, ["z"])
+    with pytest.raises(ConfigError, match="schur_block"):
+        solve([Term(block)], {"x": np.zeros(3)}, ["x"], SolverOptions(schur_block="T"))
+    with pytest.raises(ConfigError, match="weight has shape"):
+        solve([Term(block, weight=np.ones(5))], {"x": np.zeros(3)}, ["x"])
+    with pytest.raises(ConfigError, match="ftol"):
+        solve([Term(block)], {"x": np.zeros(3)}, ["x"], SolverOptions(ftol=-1))
+    with pytest.raises(ConfigError, match="unknown robust loss"):
+        solve([Term(block, loss="tukey")], {"x": np.zeros(3)}, ["x"])
+
+
+def test_callable_weight_evaluated_at_each_linearisation(rng: np.random.Generator) -> None:
+    t, y = curve_problem(rng, n_outliers=5)
+    calls = []
+
+    def weight(values: Mapping[str, np.ndarray]) -> np.ndarray:
+        calls.append(values["a"].copy())
+        return np.full(t.size, 2.0)
+
+    x0 = {"a": np.array([1.0, 1.0]), "k": np.array([-0.3, 1.5])}
+    res = solve([Term(curve_block(t, y), weight=weight)], x0, ["a", "k"], TIGHT)
+    ref = solve([Term(curve_block(t, y), weight=2.0)], x0, ["a", "k"], TIGHT)
+    assert len(calls) == res.n_jacobian_evaluations
+    np.testing.assert_allclose(res.values["a"], ref.values["a"], rtol=1e-10)
+
+
+def test_multiple_terms_and_term_bookkeeping(rng: np.random.Generator) -> None:
+    """Two terms on one block equal one stacked term; slices and per-term costs add up."""
+    t, y = curve_problem(rng)
+    half = t.size // 2
+    b1, b2 = curve_block(t[:half], y[:half]), curve_block(t[half:], y[half:])
+    x0 = {"a": np.array([1.0, 1.0]), "k": np.array([-0.3, 1.5])}
+    res = solve([Term(b1, weight=3.0, name="first"), Term(b2, weight=3.0, name="second")], x0, ["a", "k"], TIGHT)
+    ref = solve([Term(curve_block(t, y), weight=3.0)], x0, ["a", "k"], TIGHT)
+    np.testing.assert_allclose(res.values["k"], ref.values["k"], rtol=1e-9)
+    assert res.term_slices["first"] == slice(0, half)
+    assert sum(res.term_costs.values()) == pytest.approx(res.cost)
+
+
+def test_repeated_block_coordinate_calls(rng: np.random.Generator) -> None:
+    """Alternating solve() calls on two blocks converge to the joint optimum."""
+    t, y = curve_problem(rng)
+    blocks = {"a": ParameterBlock("a", np.array([1.0, 1.0])), "k": ParameterBlock("k", np.array([-0.5, 1.6]))}
+    terms = [Term(curve_block(t, y))]
+    for _ in range(200):
+        blocks = dict(solve(terms, blocks, ["a"], TIGHT).blocks)
+        blocks = dict(solve(terms, blocks, ["k"], TIGHT).blocks)
+    joint = solve(terms, blocks, ["a", "k"], TIGHT)
+    np.testing.assert_allclose(blocks["a"].value, joint.values["a"], rtol=1e-5)
+
+
+@pytest.mark.slow
+def test_large_arrow_problem_with_schur(rng: np.random.Generator) -> None:
+    """200k residuals, 50k appearance parameters + a pose: Schur path stays sparse and converges."""
+    block, T_true, c_true = arrow_problem(rng, m=200_000, n_app=50_000, k=10, noise=0.01)
+    x0 = {"T": ParameterBlock.se3("T", np.eye(4)), "c": ParameterBlock("c", np.full(50_000, 0.5))}
+    res = solve([Term(block, weight=100.0)], x0, ["T", "c"], SolverOptions(schur_block="T", max_iterations=20))
+    assert res.success
+    xi_err = np.linalg.norm(np.linalg.inv(T_true) @ res.values["T"] - np.eye(4))
+    assert xi_err < 1e-2
