@@ -1,0 +1,272 @@
+"""Per-Gaussian EWA projection, written once symbolically in casadi, with generated Jacobians.
+
+For one 3D Gaussian (mean ``mu_world`` (3) m, log-scales ``s`` (3) log m, rotation
+``r`` (3) axis-angle rad with ``R_gauss = exp(r)`` mapping the Gaussian's principal axes
+into the world) seen by a pinhole camera at pose ``exp(xi) @ T_cam_world`` the kernel returns
+
+    q = [u, v, depth, conic_uu, conic_uv, conic_vv]
+
+* ``(u, v)`` pixel of the mean, ``depth`` its camera z (m);
+* the conic is the inverse of the EWA image covariance
+  ``Sigma_2d = J W Sigma W^T J^T + dilation * I`` (px^2), ``Sigma = R diag(exp(2 s)) R^T``,
+  ``W`` the camera rotation and ``J`` the Jacobian of the perspective projection at the mean;
+
+plus the image covariance itself (forward only, used for pixel footprints) and, on request,
+``dq / d[mu (3), s (3), r (3), rho (3), phi (3)]`` (6, 15), where ``xi = [rho, phi]`` is the left
+perturbation of ``T_cam_world`` (``T <- exp(xi) @ T``), evaluated at ``xi = 0``.
+
+Cameras are rectified (no distortion): images with lens distortion must be undistorted by the
+caller (``cv2.undistort``) and rendered with the distortion-free intrinsics.
+
+The symbolic function is evaluated over all Gaussians at once with ``casadi.Function.map``
+(threaded); it can be JIT-compiled with the system C compiler (``jit=True``), with the
+casadi virtual machine as fallback when compilation fails.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from functools import lru_cache
+
+import casadi as ca
+import numpy as np
+
+from .camera import Camera
+from .errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+#: Names of the kernel outputs, in order (rows of the Jacobian).
+OUTPUT_NAMES = ("u", "v", "depth", "conic_uu", "conic_uv", "conic_vv")
+#: Names of the differentiated inputs, in order (columns of the Jacobian).
+INPUT_NAMES = ("mean", "log_scale", "rotation", "rho", "phi")
+N_OUT = 6
+N_DIFF = 15
+N_GAUSS_IN = 9  # mean, log_scale, rotation
+N_CAM_IN = 23  # R_cam_world (9, row-major), t_cam_world (3), xi (6), fx, fy, cx, cy, dilation
+
+
+# --------------------------------------------------------------------------- symbolic pieces
+def _skew(v: ca.SX) -> ca.SX:
+    return ca.vertcat(
+        ca.horzcat(0, -v[2], v[1]),
+        ca.horzcat(v[2], 0, -v[0]),
+        ca.horzcat(-v[1], v[0], 0),
+    )
+
+
+def _rodrigues_coefficients(phi: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX]:
+    """``sin t / t``, ``(1 - cos t) / t^2``, ``(t - sin t) / t^3`` with Taylor series near 0.
+
+    The exact branch never sees ``t = 0`` (its argument is replaced there), so neither the
+    values nor the generated derivatives can become NaN.
+    """
+    t2 = ca.dot(phi, phi)
+    small = t2 < 1e-8
+    t2s = ca.if_else(small, 1.0, t2)
+    t = ca.sqrt(t2s)
+    a = ca.if_else(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, ca.sin(t) / t)
+    b = ca.if_else(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - ca.cos(t)) / t2s)
+    c = ca.if_else(small, 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0, (t - ca.sin(t)) / (t2s * t))
+    return a, b, c
+
+
+def _so3_exp(phi: ca.SX) -> ca.SX:
+    a, b, _ = _rodrigues_coefficients(phi)
+    K = _skew(phi)
+    return ca.SX.eye(3) + a * K + b * (K @ K)
+
+
+def _se3_exp(xi: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """Rotation (3, 3) and translation (3,) of ``exp(xi)``, ``xi = [rho, phi]``."""
+    rho, phi = xi[0:3], xi[3:6]
+    a, b, c = _rodrigues_coefficients(phi)
+    K = _skew(phi)
+    K2 = K @ K
+    R = ca.SX.eye(3) + a * K + b * K2
+    V = ca.SX.eye(3) + b * K + c * K2  # left Jacobian of SO(3)
+    return R, V @ rho
+
+
+def _projection_expressions() -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]:
+    """Symbolic inputs ``(g (9), c (23))`` and outputs ``(q (6), cov2d (3), dq/d[g, xi] (6, 15))``."""
+    g = ca.SX.sym("g", N_GAUSS_IN)
+    c = ca.SX.sym("c", N_CAM_IN)
+    mu, log_s, rot = g[0:3], g[3:6], g[6:9]
+    R_cam_world = ca.reshape(c[0:9], 3, 3).T  # row-major in, casadi is column-major
+    t_cam_world = c[9:12]
+    xi = c[12:18]
+    fx, fy, cx, cy, dilation = c[18], c[19], c[20], c[21], c[22]
+
+    R_pert, t_pert = _se3_exp(xi)
+    W = R_pert @ R_cam_world  # rotation of exp(xi) @ T_cam_world
+    t = R_pert @ t_cam_world + t_pert
+    p_cam = W @ mu + t
+    X, Y, Z = p_cam[0], p_cam[1], p_cam[2]
+    inv_z = 1.0 / Z
+    u = fx * X * inv_z + cx
+    v = fy * Y * inv_z + cy
+
+    R_gauss = _so3_exp(rot)
+    M = R_gauss @ ca.diag(ca.exp(log_s))  # Sigma = M M^T
+    Jp = ca.vertcat(
+        ca.horzcat(fx * inv_z, 0, -fx * X * inv_z * inv_z),
+        ca.horzcat(0, fy * inv_z, -fy * Y * inv_z * inv_z),
+    )
+    A = Jp @ W @ M  # (2, 3): Sigma_2d = A A^T + dilation I
+    s_uu = ca.dot(A[0, :], A[0, :]) + dilation
+    s_uv = ca.dot(A[0, :], A[1, :])
+    s_vv = ca.dot(A[1, :], A[1, :]) + dilation
+    det = s_uu * s_vv - s_uv * s_uv
+    q = ca.vertcat(u, v, Z, s_vv / det, -s_uv / det, s_uu / det)
+    cov2d = ca.vertcat(s_uu, s_uv, s_vv)
+    dq = ca.jacobian(q, ca.vertcat(g, xi))
+    return g, c, q, cov2d, dq
+
+
+@lru_cache(maxsize=4)
+def _base_functions(jit: bool) -> tuple[ca.Function, ca.Function, bool]:
+    """Forward ``(g, c) -> (q, cov2d)`` and Jacobian ``(g, c) -> (q, cov2d, vec(dq))`` functions,
+    and whether they are compiled."""
+    g, c, q, cov2d, dq = _projection_expressions()
+    dq_flat = ca.densify(ca.reshape(dq, N_OUT * N_DIFF, 1))  # column-major: index = row + 6 * col
+    opts: dict = {}
+    if jit:
+        opts = {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"], "verbose": False}}
+    try:
+        f_fwd = ca.Function("gauss_proj", [g, c], [q, cov2d], opts)
+        f_jac = ca.Function("gauss_proj_jac", [g, c], [q, cov2d, dq_flat], opts)
+        if jit:  # force compilation now, so a failure falls back here and not mid-render
+            f_jac(np.zeros(N_GAUSS_IN), np.r_[np.eye(3).ravel(), np.zeros(9), 1, 1, 0, 0, 0.3])
+    except Exception as exc:  # noqa: BLE001 - any compiler failure: use the VM
+        log.warning("casadi JIT compilation failed (%s); using the casadi virtual machine", exc)
+        return _base_functions(False)
+    return f_fwd, f_jac, jit
+
+
+@dataclass(frozen=True)
+class Projection:
+    """Projected Gaussians (all arrays over the G projected Gaussians).
+
+    Attributes
+    ----------
+    uv : (G, 2) pixel of the mean.
+    depth : (G,) camera z of the mean, m.
+    conic : (G, 3) inverse image covariance ``(a, b, c)`` of ``[[a, b], [b, c]]``, 1/px^2.
+    cov2d : (G, 3) image covariance ``(s_uu, s_uv, s_vv)``, px^2 (dilation included).
+    jacobian : (G, 6, 15) ``d[u, v, depth, conic] / d[mean, log_scale, rotation, rho, phi]``
+        (pose columns for a left perturbation of ``T_cam_world``), or ``None``.
+    """
+
+    uv: np.ndarray
+    depth: np.ndarray
+    conic: np.ndarray
+    cov2d: np.ndarray
+    jacobian: np.ndarray | None
+
+
+class ProjectionKernel:
+    """Evaluates the symbolic projection over many Gaussians (``casadi.Function.map``).
+
+    Parameters
+    ----------
+    jit : compile the kernel to C with the system compiler (falls back to the casadi VM).
+    n_threads : threads for the mapped evaluation (``"thread"`` map); 1 gives a serial map.
+    """
+
+    def __init__(self, jit: bool = True, n_threads: int = 2) -> None:
+        if n_threads < 1:
+            raise ConfigError(f"n_threads must be >= 1, got {n_threads}")
+        self.jit = jit
+        self.n_threads = n_threads
+        self._f_fwd, self._f_jac, self.compiled = _base_functions(jit)
+        self._maps: dict[tuple[bool, int], ca.Function] = {}
+
+    def _mapped(self, jacobian: bool, n: int) -> ca.Function:
+        key = (jacobian, n)
+        f = self._maps.get(key)
+        if f is None:
+            base = self._f_jac if jacobian else self._f_fwd
+            # Compiled code runs fastest serially (measured: threads give nothing over JIT);
+            # the virtual machine gains from a thread map.
+            use_threads = self.n_threads > 1 and not self.compiled
+            f = base.map(n, "thread", self.n_threads) if use_threads else base.map(n, "serial")
+            if len(self._maps) > 16:  # sizes change per frame: keep a small cache
+                self._maps.clear()
+            self._maps[key] = f
+        return f
+
+    @staticmethod
+    def camera_vector(T_cam_world: np.ndarray, camera: Camera, dilation: float, xi: np.ndarray | None = None) -> np.ndarray:
+        """The kernel's shared input (23,): ``R`` row-major, ``t``, ``xi``, ``fx, fy, cx, cy``, dilation."""
+        if camera.has_distortion:
+            raise ConfigError("the Gaussian renderer needs an undistorted camera: undistort the images first")
+        T = np.asarray(T_cam_world, dtype=float)
+        xi = np.zeros(6) if xi is None else np.asarray(xi, dtype=float)
+        return np.r_[T[:3, :3].ravel(), T[:3, 3], xi, camera.fx, camera.fy, camera.cx, camera.cy, float(dilation)]
+
+    def project(
+        self,
+        means: np.ndarray,
+        log_scales: np.ndarray,
+        rotations: np.ndarray,
+        T_cam_world: np.ndarray,
+        camera: Camera,
+        dilation: float = 0.3,
+        want_jacobians: bool = False,
+        xi: np.ndarray | None = None,
+    ) -> Projection:
+        """Project G Gaussians.
+
+        Parameters
+        ----------
+        means : (G, 3) world, m.
+        log_scales : (G, 3) log m.
+        rotations : (G, 3) axis-angle of ``world_R_gaussian``, rad.
+        T_cam_world : (4, 4) camera pose.
+        camera : undistorted pinhole camera.
+        dilation : added to the image covariance diagonal, px^2 (anti-aliasing, conditioning).
+        want_jacobians : also return the (G, 6, 15) Jacobian.
+        xi : optional left perturbation (6,) of the pose (tests); zero by default.
+        """
+        G = int(np.shape(means)[0])
+        cam = self.camera_vector(T_cam_world, camera, dilation, xi)
+        if G == 0:
+            z = np.zeros((0,))
+            return Projection(np.zeros((0, 2)), z, np.zeros((0, 3)), np.zeros((0, 3)),
+                              np.zeros((0, N_OUT, N_DIFF)) if want_jacobians else None)
+        # casadi is column-major: a (9, G) casadi matrix is a C-ordered numpy (G, 9) array.
+        g = np.empty((G, N_GAUSS_IN))
+        g[:, 0:3] = means
+        g[:, 3:6] = log_scales
+        g[:, 6:9] = rotations
+        c = np.ascontiguousarray(np.broadcast_to(cam, (G, N_CAM_IN)))
+        q = np.empty((G, N_OUT))
+        cov2d = np.empty((G, 3))
+        # Evaluate into numpy memory (casadi's DM conversion of big outputs costs more than the kernel).
+        buf, evaluate = self._mapped(want_jacobians, G).buffer()
+        buf.set_arg(0, memoryview(g))
+        buf.set_arg(1, memoryview(c))
+        buf.set_res(0, memoryview(q))
+        buf.set_res(1, memoryview(cov2d))
+        jac = None
+        if want_jacobians:
+            jac_flat = np.empty((G, N_OUT * N_DIFF))
+            buf.set_res(2, memoryview(jac_flat))
+        evaluate()
+        if want_jacobians:
+            # vec(dq) is column-major (row + 6 * col): (G, 15, 6) -> (G, 6, 15)
+            jac = np.ascontiguousarray(jac_flat.reshape(G, N_DIFF, N_OUT).transpose(0, 2, 1))
+        return Projection(
+            uv=np.ascontiguousarray(q[:, 0:2]),
+            depth=np.ascontiguousarray(q[:, 2]),
+            conic=np.ascontiguousarray(q[:, 3:6]),
+            cov2d=np.ascontiguousarray(cov2d),
+            jacobian=jac,
+        )
+
+
+@lru_cache(maxsize=8)
+def get_kernel(jit: bool = True, n_threads: int = 2) -> ProjectionKernel:
+    """Shared kernel instance (building and compiling it takes a second or two)."""
+    return ProjectionKernel(jit=jit, n_threads=n_threads)

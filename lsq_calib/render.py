@@ -1,0 +1,632 @@
+"""Fast CPU splat renderer of a :class:`~lsq_calib.proxy.GaussianProxy` with exact sparse Jacobians.
+
+Pipeline (no Python loop over pixels or Gaussians):
+
+1. numpy pre-cull: means behind the camera (``z < near``) or whose bounding sphere of
+   ``footprint_sigma`` scales misses the image;
+2. casadi projection kernel (:mod:`lsq_calib.projection`): pixel mean, depth, EWA conic;
+3. per-Gaussian footprint: the ellipse where ``alpha_i G_i(p) >= alpha_min`` and at most
+   ``footprint_sigma`` Mahalanobis radii, ``r_i^2 = min(footprint_sigma^2, 2 ln(o_i / alpha_min))``;
+   a pixel sample ``p`` pairs with Gaussian ``i`` iff ``d^T conic_i d <= r_i^2`` (``d = p - uv_i``);
+4. Gaussians sorted once by depth of their means, then bucketed into image rows (full image) or
+   tiles of the sample set (sampled pixels); each row/tile is processed by one thread, so the
+   per-pixel lists come out depth-ordered without a global pair sort (numba, parallel);
+5. front-to-back compositing per pixel:
+   ``a_i = min(o_i G_i(p), alpha_max)``, ``w_i = T_i a_i``, ``T_{i+1} = T_i (1 - a_i)``, stop after the
+   first pair that brings ``T`` below ``transmittance_min``;
+6. backward pass (optional): the standard front-to-back derivative
+   ``dY/da_i = T_i f_i - (sum_{j>i} w_j f_j) / (1 - a_i)``, ``dY/df_i = w_i``, chained with the
+   casadi Jacobian of the projection; sparse CSR matrices over the proxy's flat parameter vector and
+   dense (P, 6) pose Jacobians.
+
+Outputs per pixel sample (all *unnormalised* sums over the composited Gaussians):
+
+* ``color = gain_t * sum_i w_i c_i + bias_t`` (exposure only when a frame index is given);
+* ``depth = sum_i w_i z_i`` (m) and ``inv_depth = sum_i w_i / z_i`` (1/m), with ``z_i`` the camera
+  depth of the Gaussian's mean. Divide by ``alpha`` for the alpha-normalised values;
+* ``alpha = sum_i w_i = 1 - T_final``, the validity mask ``M``.
+
+The Jacobians are exact for the function as evaluated: the pixel/Gaussian pair set, the depth
+order and the termination point are held fixed (they change only on measure-zero boundaries),
+and a clamped ``a_i = alpha_max`` has zero derivative with respect to that Gaussian's parameters.
+
+Pose Jacobians are with respect to a left perturbation of ``T_cam_world``
+(``T_cam_world <- exp(xi) @ T_cam_world``). Since ``T_cam_world = T_cam_lidar @ inv(T_world_lidar)``,
+this is also the left perturbation of ``T_cam_lidar``.
+
+Cameras must be undistorted pinholes (see :mod:`lsq_calib.projection`). Image pyramids: render
+with ``camera.scaled(0.5)``; the proxy is resolution independent.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numba as nb
+import numpy as np
+import scipy.sparse as sp
+
+from .camera import Camera
+from .errors import ConfigError
+from .projection import get_kernel
+
+log = logging.getLogger(__name__)
+
+OUTPUTS = ("color", "depth", "inv_depth", "alpha")
+PARAM_BLOCKS = ("means", "log_scales", "rotations", "opacities", "colors", "exposure")
+ALL_BLOCKS = ("pose",) + PARAM_BLOCKS
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """Renderer settings (defaults live here only).
+
+    Attributes
+    ----------
+    dilation : added to the diagonal of each image covariance, px^2.
+    near : Gaussians whose mean is closer than this (camera z, m) are culled.
+    footprint_sigma : largest Mahalanobis radius of a footprint.
+    alpha_min : footprints end where ``o_i G_i`` falls below this (0 disables the bound).
+    alpha_max : per-pair opacity clamp.
+    transmittance_min : early termination threshold on ``T`` (0 disables early termination).
+    tile_size : tile edge, px, for binning sampled pixels.
+    jit : JIT-compile the casadi projection kernel (falls back to the casadi VM).
+    n_threads : threads of the casadi VM map when not compiled.
+    """
+
+    dilation: float = 0.3
+    near: float = 0.2
+    footprint_sigma: float = 3.0
+    alpha_min: float = 1.0 / 255.0
+    alpha_max: float = 0.99
+    transmittance_min: float = 1e-4
+    tile_size: int = 8
+    jit: bool = True
+    n_threads: int = 2
+
+    def __post_init__(self) -> None:
+        if self.footprint_sigma <= 0 or not 0 < self.alpha_max < 1 or self.alpha_min < 0:
+            raise ConfigError("footprint_sigma > 0, 0 < alpha_max < 1 and alpha_min >= 0 are required")
+        if self.near <= 0 or self.dilation < 0 or self.tile_size < 1 or self.transmittance_min < 0:
+            raise ConfigError("near > 0, dilation >= 0, tile_size >= 1, transmittance_min >= 0 are required")
+
+
+@dataclass(frozen=True)
+class RenderOutput:
+    """What :func:`render` returns for P pixel samples.
+
+    Attributes
+    ----------
+    color : (P, C) rendered colour (exposure applied when a frame index was given).
+    depth : (P,) ``sum w_i z_i``, m (not normalised by alpha).
+    inv_depth : (P,) ``sum w_i / z_i``, 1/m (not normalised by alpha).
+    alpha : (P,) accumulated opacity ``1 - T_final`` (the validity mask M).
+    n_pairs : pixel-Gaussian pairs emitted (inside footprints).
+    n_pairs_used : pairs composited (before early termination).
+    n_visible : Gaussians with at least one emitted pair.
+    pose_jacobians : output name -> dense (P*C or P, 6) Jacobian wrt the left pose perturbation.
+    param_jacobians : output name -> CSR (P*C or P, n_params) over the proxy's flat vector;
+        colour rows are ``p * C + c``.
+    """
+
+    color: np.ndarray
+    depth: np.ndarray
+    inv_depth: np.ndarray
+    alpha: np.ndarray
+    n_pairs: int
+    n_pairs_used: int
+    n_visible: int
+    pose_jacobians: dict[str, np.ndarray] = field(default_factory=dict)
+    param_jacobians: dict[str, sp.csr_matrix] = field(default_factory=dict)
+
+
+# =========================================================================== numba kernels
+@nb.njit(cache=True)
+def _bucket_rows(v0: np.ndarray, v1: np.ndarray, n_rows: int) -> tuple[np.ndarray, np.ndarray]:
+    """CSR of Gaussians per row (Gaussians already in depth order; order is kept)."""
+    counts = np.zeros(n_rows + 1, dtype=np.int64)
+    for i in range(v0.size):
+        for y in range(v0[i], v1[i] + 1):
+            counts[y + 1] += 1
+    for y in range(n_rows):
+        counts[y + 1] += counts[y]
+    pos = counts[:-1].copy()
+    out = np.empty(counts[n_rows], dtype=np.int32)
+    for i in range(v0.size):
+        for y in range(v0[i], v1[i] + 1):
+            out[pos[y]] = i
+            pos[y] += 1
+    return counts, out
+
+
+@nb.njit(cache=True)
+def _bucket_tiles(tx0, tx1, ty0, ty1, ntx: int, nty: int) -> tuple[np.ndarray, np.ndarray]:
+    """CSR of Gaussians per tile (tile id ``ty * ntx + tx``), depth order kept."""
+    n_tiles = ntx * nty
+    counts = np.zeros(n_tiles + 1, dtype=np.int64)
+    for i in range(tx0.size):
+        for ty in range(ty0[i], ty1[i] + 1):
+            for tx in range(tx0[i], tx1[i] + 1):
+                counts[ty * ntx + tx + 1] += 1
+    for t in range(n_tiles):
+        counts[t + 1] += counts[t]
+    pos = counts[:-1].copy()
+    out = np.empty(counts[n_tiles], dtype=np.int32)
+    for i in range(tx0.size):
+        for ty in range(ty0[i], ty1[i] + 1):
+            for tx in range(tx0[i], tx1[i] + 1):
+                t = ty * ntx + tx
+                out[pos[t]] = i
+                pos[t] += 1
+    return counts, out
+
+
+@nb.njit(cache=True, inline="always")
+def _row_interval(y, u, v, a, b, c, r2, width):
+    """Pixel columns ``[x0, x1]`` of row ``y`` inside the ellipse ``a dx^2 + 2b dx dy + c dy^2 <= r2``."""
+    dy = y - v
+    disc = b * b * dy * dy - a * (c * dy * dy - r2)
+    if disc < 0.0:
+        return 0, -1
+    s = math.sqrt(disc)
+    x0 = max(0, int(math.ceil(u + (-b * dy - s) / a)))
+    x1 = min(width - 1, int(math.floor(u + (-b * dy + s) / a)))
+    return x0, x1
+
+
+@nb.njit(cache=True, parallel=True)
+def _grid_lists(row_start, row_gauss, u, v, ca, cb, cc, r2, width, height):
+    """Per-pixel (row-major) depth-ordered Gaussian lists of the full image: (start (HW+1,), gauss)."""
+    n_pix = width * height
+    counts = np.zeros(n_pix + 1, dtype=np.int64)
+    for y in nb.prange(height):
+        base = y * width + 1
+        for k in range(row_start[y], row_start[y + 1]):
+            i = row_gauss[k]
+            x0, x1 = _row_interval(y, u[i], v[i], ca[i], cb[i], cc[i], r2[i], width)
+            for x in range(x0, x1 + 1):
+                counts[base + x] += 1
+    start = np.cumsum(counts)
+    gauss = np.empty(start[n_pix], dtype=np.int32)
+    for y in nb.prange(height):
+        pos = start[y * width : (y + 1) * width].copy()
+        for k in range(row_start[y], row_start[y + 1]):
+            i = row_gauss[k]
+            x0, x1 = _row_interval(y, u[i], v[i], ca[i], cb[i], cc[i], r2[i], width)
+            for x in range(x0, x1 + 1):
+                gauss[pos[x]] = i
+                pos[x] += 1
+    return start, gauss
+
+
+@nb.njit(cache=True, parallel=True)
+def _sample_lists(tile_start, tile_samples, tile_gstart, tile_gauss, px, py, u, v, ca, cb, cc, r2):
+    """Per-sample depth-ordered Gaussian lists for scattered samples binned in tiles."""
+    n_s = px.size
+    n_tiles = tile_start.size - 1
+    counts = np.zeros(n_s + 1, dtype=np.int64)
+    for t in nb.prange(n_tiles):
+        for k in range(tile_gstart[t], tile_gstart[t + 1]):
+            i = tile_gauss[k]
+            for m in range(tile_start[t], tile_start[t + 1]):
+                s = tile_samples[m]
+                dx = px[s] - u[i]
+                dy = py[s] - v[i]
+                if ca[i] * dx * dx + 2.0 * cb[i] * dx * dy + cc[i] * dy * dy <= r2[i]:
+                    counts[s + 1] += 1
+    start = np.cumsum(counts)
+    gauss = np.empty(start[n_s], dtype=np.int32)
+    pos = start[:-1].copy()
+    for t in nb.prange(n_tiles):
+        for k in range(tile_gstart[t], tile_gstart[t + 1]):
+            i = tile_gauss[k]
+            for m in range(tile_start[t], tile_start[t + 1]):
+                s = tile_samples[m]
+                dx = px[s] - u[i]
+                dy = py[s] - v[i]
+                if ca[i] * dx * dx + 2.0 * cb[i] * dx * dy + cc[i] * dy * dy <= r2[i]:
+                    gauss[pos[s]] = i
+                    pos[s] += 1
+    return start, gauss
+
+
+@nb.njit(cache=True, parallel=True)
+def _composite(start, gauss, px, py, u, v, ca, cb, cc, opac, depth, feat, alpha_max, t_min):
+    """Front-to-back compositing. Returns colour (P, C), depth, inv depth, alpha, used pairs (P,),
+    and the per-pair clamped alpha (negative when clamped)."""
+    n_s = px.size
+    n_c = feat.shape[1]
+    col = np.zeros((n_s, n_c))
+    dep = np.zeros(n_s)
+    idep = np.zeros(n_s)
+    acc = np.zeros(n_s)
+    n_used = np.zeros(n_s, dtype=np.int64)
+    pair_a = np.zeros(gauss.size)
+    for p in nb.prange(n_s):
+        T = 1.0
+        k_end = start[p]
+        for k in range(start[p], start[p + 1]):
+            i = gauss[k]
+            dx = px[p] - u[i]
+            dy = py[p] - v[i]
+            a = opac[i] * math.exp(-0.5 * (ca[i] * dx * dx + 2.0 * cb[i] * dx * dy + cc[i] * dy * dy))
+            if a > alpha_max:
+                a = alpha_max
+                pair_a[k] = -a
+            else:
+                pair_a[k] = a
+            w = T * a
+            for c in range(n_c):
+                col[p, c] += w * feat[i, c]
+            dep[p] += w * depth[i]
+            idep[p] += w / depth[i]
+            T *= 1.0 - a
+            k_end = k + 1
+            if T < t_min:
+                break
+        acc[p] = 1.0 - T
+        n_used[p] = k_end - start[p]
+    return col, dep, idep, acc, n_used, pair_a
+
+
+@nb.njit(cache=True, parallel=True)
+def _backward(
+    start, gauss, n_used, pair_a, px, py, u, v, ca, cb, cc, opac, depth, feat, jq, gid,
+    col_raw, dep_out, idep_out, acc_out, gain,
+    want, geo_mask, off_geo, off_opac, off_col, off_exp, frame,
+    indptr, data, indices, pose,
+):
+    """Sparse Jacobian rows of every requested output (index o: 0 colour, 1 depth, 2 inv depth,
+    3 alpha) and their dense pose Jacobians.
+
+    ``want[o]``: output o requested. ``geo_mask``: (3,) means/log_scales/rotations requested.
+    ``off_*``: column offsets of the blocks in the flat vector (-1: block not requested).
+    ``indptr[o]``, ``data[o]``, ``indices[o]``: preallocated CSR of output o; ``pose[o]`` (rows, 6)
+    or a (0, 6) array when the pose is not requested.
+    """
+    n_s = px.size
+    n_c = feat.shape[1]
+    want_pose = pose[0].shape[0] > 0 or pose[1].shape[0] > 0 or pose[2].shape[0] > 0 or pose[3].shape[0] > 0
+    need_jq = geo_mask[0] or geo_mask[1] or geo_mask[2] or want_pose
+    for p in nb.prange(n_s):
+        T = 1.0
+        cum_c = np.zeros(n_c)
+        cum_d = 0.0
+        cum_id = 0.0
+        cum_a = 0.0
+        g_a = np.zeros(n_c + 3)  # dY/da for colour channels, depth, inv depth, alpha
+        da = np.zeros(15)
+        wpos = np.zeros(n_c + 3, dtype=np.int64)
+        for c in range(n_c):
+            wpos[c] = indptr[0][p * n_c + c]
+        wpos[n_c] = indptr[1][p]
+        wpos[n_c + 1] = indptr[2][p]
+        wpos[n_c + 2] = indptr[3][p]
+        for k in range(start[p], start[p] + n_used[p]):
+            i = gauss[k]
+            g = gid[i]
+            a = pair_a[k]
+            clamped = a < 0.0
+            if clamped:
+                a = -a
+            w = T * a
+            z = depth[i]
+            for c in range(n_c):
+                cum_c[c] += w * feat[i, c]
+            cum_d += w * z
+            cum_id += w / z
+            cum_a += w
+            inv1m = 1.0 / (1.0 - a)
+            for c in range(n_c):
+                g_a[c] = T * feat[i, c] - (col_raw[p, c] - cum_c[c]) * inv1m
+            g_a[n_c] = T * z - (dep_out[p] - cum_d) * inv1m
+            g_a[n_c + 1] = T / z - (idep_out[p] - cum_id) * inv1m
+            g_a[n_c + 2] = T - (acc_out[p] - cum_a) * inv1m
+            # da/d(theta) through the Gaussian's pixel mean and conic
+            da_dl = 0.0
+            for j in range(15):
+                da[j] = 0.0
+            if not clamped:
+                da_dl = a * (1.0 - opac[i])
+                if need_jq:
+                    dx = px[p] - u[i]
+                    dy = py[p] - v[i]
+                    dq0 = a * (ca[i] * dx + cb[i] * dy)
+                    dq1 = a * (cb[i] * dx + cc[i] * dy)
+                    dq3 = -0.5 * a * dx * dx
+                    dq4 = -a * dx * dy
+                    dq5 = -0.5 * a * dy * dy
+                    for j in range(15):
+                        da[j] = (dq0 * jq[i, 0, j] + dq1 * jq[i, 1, j] + dq3 * jq[i, 3, j]
+                                 + dq4 * jq[i, 4, j] + dq5 * jq[i, 5, j])
+            for o in range(4):
+                if not want[o]:
+                    continue
+                n_rows_o = n_c if o == 0 else 1
+                for c in range(n_rows_o):
+                    row = p
+                    gz = 0.0
+                    if o == 0:
+                        ga = g_a[c] * gain
+                        row = p * n_c + c
+                    elif o == 1:
+                        ga = g_a[n_c]
+                        gz = w
+                    elif o == 2:
+                        ga = g_a[n_c + 1]
+                        gz = -w / (z * z)
+                    else:
+                        ga = g_a[n_c + 2]
+                    slot = c if o == 0 else n_c + o - 1
+                    q = wpos[slot]
+                    for blk in range(3):
+                        if geo_mask[blk]:
+                            for j in range(3):
+                                data[o][q] = ga * da[3 * blk + j] + gz * jq[i, 2, 3 * blk + j]
+                                indices[o][q] = off_geo[blk] + 3 * g + j
+                                q += 1
+                    if off_opac >= 0:
+                        data[o][q] = ga * da_dl
+                        indices[o][q] = off_opac + g
+                        q += 1
+                    if o == 0 and off_col >= 0:
+                        data[o][q] = w * gain
+                        indices[o][q] = off_col + n_c * g + c
+                        q += 1
+                    wpos[slot] = q
+                    if pose[o].shape[0] > 0:
+                        for j in range(6):
+                            pose[o][np.int64(row), j] += ga * da[9 + j] + gz * jq[i, 2, 9 + j]
+            T *= 1.0 - a
+        if want[0] and off_exp >= 0:
+            for c in range(n_c):
+                q = wpos[c]
+                data[0][q] = col_raw[p, c]
+                indices[0][q] = off_exp + 2 * frame
+                data[0][q + 1] = 1.0
+                indices[0][q + 1] = off_exp + 2 * frame + 1
+                wpos[c] = q + 2
+
+
+@nb.njit(cache=True)
+def _used_gaussians(start, gauss, n_used, n_gauss):
+    """(V,) bool: Gaussian composited into at least one sample."""
+    used = np.zeros(n_gauss, dtype=np.bool_)
+    for p in range(n_used.size):
+        for k in range(start[p], start[p] + n_used[p]):
+            used[gauss[k]] = True
+    return used
+
+
+# =========================================================================== driver
+def _sigmoid(x: np.ndarray) -> np.ndarray:
+    return 0.5 * (1.0 + np.tanh(0.5 * x))
+
+
+@dataclass(frozen=True)
+class _Visible:
+    """Gaussians that survive the pre-cull, sorted by depth."""
+
+    ids: np.ndarray  # (V,) proxy indices
+    uv: np.ndarray
+    depth: np.ndarray
+    conic: np.ndarray
+    cov2d: np.ndarray
+    opac: np.ndarray
+    r2: np.ndarray
+
+
+def _project_visible(proxy, camera: Camera, T_cam_world: np.ndarray, config: RenderConfig) -> _Visible:
+    R, t = T_cam_world[:3, :3], T_cam_world[:3, 3]
+    means = proxy.means
+    z = means @ R[2] + t[2]
+    front = np.flatnonzero(z > config.near)
+    p_cam = means[front] @ R.T + t
+    zf = p_cam[:, 2]
+    opac_all = _sigmoid(proxy.opacity_logits[front])
+    keep = opac_all > config.alpha_min
+    # conservative image test with the bounding sphere of footprint_sigma times the largest scale
+    rad = (config.footprint_sigma * np.exp(proxy.log_scales[front].max(axis=1)) * max(camera.fx, camera.fy) / zf
+           + 3.0 * math.sqrt(config.dilation) + 1.0)
+    uf = camera.fx * p_cam[:, 0] / zf + camera.cx
+    vf = camera.fy * p_cam[:, 1] / zf + camera.cy
+    keep &= (uf + rad > -0.5) & (uf - rad < camera.width - 0.5) & (vf + rad > -0.5) & (vf - rad < camera.height - 0.5)
+    ids = front[keep]
+    ids = ids[np.argsort(zf[keep], kind="stable")]
+    kernel = get_kernel(config.jit, config.n_threads)
+    proj = kernel.project(proxy.means[ids], proxy.log_scales[ids], proxy.rotations[ids], T_cam_world, camera,
+                          config.dilation, want_jacobians=False)
+    opac = _sigmoid(proxy.opacity_logits[ids])
+    r2 = np.full(ids.size, config.footprint_sigma**2)
+    if config.alpha_min > 0:
+        r2 = np.minimum(r2, 2.0 * np.log(opac / config.alpha_min))
+    return _Visible(ids, proj.uv, proj.depth, proj.conic, proj.cov2d, opac, r2)
+
+
+def _pair_lists(vis: _Visible, camera: Camera, px: np.ndarray | None, py: np.ndarray | None, config: RenderConfig):
+    """Depth-ordered per-sample Gaussian lists ``(start (P+1,), gauss)`` and the sample coordinates."""
+    u, v = vis.uv[:, 0], vis.uv[:, 1]
+    hu = np.sqrt(vis.r2 * vis.cov2d[:, 0])
+    hv = np.sqrt(vis.r2 * vis.cov2d[:, 2])
+    ca, cb, cc = (np.ascontiguousarray(vis.conic[:, j]) for j in range(3))
+    u = np.ascontiguousarray(u)
+    v = np.ascontiguousarray(v)
+    if px is None:
+        W, H = camera.width, camera.height
+        v0 = np.maximum(np.ceil(v - hv), 0).astype(np.int64)
+        v1 = np.minimum(np.floor(v + hv), H - 1).astype(np.int64)
+        u0 = np.ceil(u - hu)
+        u1 = np.floor(u + hu)
+        ok = (v1 >= v0) & (u1 >= 0) & (u0 <= W - 1)
+        v0 = np.where(ok, v0, 0)
+        v1 = np.where(ok, v1, -1)
+        row_start, row_gauss = _bucket_rows(v0, v1, H)
+        start, gauss = _grid_lists(row_start, row_gauss, u, v, ca, cb, cc, vis.r2, W, H)
+        grid_v, grid_u = np.divmod(np.arange(W * H, dtype=np.int64), W)
+        return start, gauss, grid_u.astype(float), grid_v.astype(float)
+    ts = float(config.tile_size)
+    x0, y0 = px.min(), py.min()
+    ntx = int((px.max() - x0) // ts) + 1
+    nty = int((py.max() - y0) // ts) + 1
+    stx = ((px - x0) // ts).astype(np.int64)
+    sty = ((py - y0) // ts).astype(np.int64)
+    tile_of_sample = sty * ntx + stx
+    order = np.argsort(tile_of_sample, kind="stable").astype(np.int32)
+    tile_start = np.zeros(ntx * nty + 1, dtype=np.int64)
+    np.cumsum(np.bincount(tile_of_sample, minlength=ntx * nty), out=tile_start[1:])
+    tx0 = np.floor((u - hu - x0) / ts)
+    tx1 = np.floor((u + hu - x0) / ts)
+    ty0 = np.floor((v - hv - y0) / ts)
+    ty1 = np.floor((v + hv - y0) / ts)
+    ok = (tx1 >= 0) & (tx0 <= ntx - 1) & (ty1 >= 0) & (ty0 <= nty - 1)
+    tx0 = np.clip(tx0, 0, ntx - 1).astype(np.int64)
+    tx1 = np.where(ok, np.clip(tx1, 0, ntx - 1), -1).astype(np.int64)
+    ty0 = np.clip(ty0, 0, nty - 1).astype(np.int64)
+    ty1 = np.where(ok, np.clip(ty1, 0, nty - 1), -1).astype(np.int64)
+    tile_gstart, tile_gauss = _bucket_tiles(tx0, tx1, ty0, ty1, ntx, nty)
+    start, gauss = _sample_lists(tile_start, order, tile_gstart, tile_gauss, px, py, u, v, ca, cb, cc, vis.r2)
+    return start, gauss, px, py
+
+
+def render(
+    proxy,
+    camera: Camera,
+    T_cam_world: np.ndarray,
+    pixels: np.ndarray | None = None,
+    frame_index: int | None = None,
+    want_jacobians: bool = False,
+    config: RenderConfig = RenderConfig(),
+    blocks: tuple[str, ...] = ALL_BLOCKS,
+    outputs: tuple[str, ...] = OUTPUTS,
+) -> RenderOutput:
+    """Render a Gaussian proxy at pixel samples, optionally with exact Jacobians.
+
+    Parameters
+    ----------
+    proxy : :class:`~lsq_calib.proxy.GaussianProxy` (G Gaussians, C colour channels).
+    camera : undistorted pinhole camera (use ``camera.scaled(s)`` for pyramid levels).
+    T_cam_world : (4, 4) camera pose.
+    pixels : (P, 2) ``(u, v)`` sample positions (any real values), or ``None`` for every pixel
+        centre in row-major order (``camera.pixel_grid()``), P = H * W.
+    frame_index : apply the exposure ``(gain, bias)`` of this frame to the colour, or ``None``.
+    want_jacobians : also compute Jacobians.
+    config : renderer settings.
+    blocks : Jacobian blocks to fill: ``"pose"`` (dense) and any of ``"means"``, ``"log_scales"``,
+        ``"rotations"``, ``"opacities"``, ``"colors"``, ``"exposure"`` (sparse columns of the
+        proxy's flat vector; unrequested blocks' columns stay empty).
+    outputs : which outputs get Jacobians (subset of ``"color"``, ``"depth"``, ``"inv_depth"``, ``"alpha"``).
+
+    Returns
+    -------
+    RenderOutput
+    """
+    bad = [b for b in blocks if b not in ALL_BLOCKS] + [o for o in outputs if o not in OUTPUTS]
+    if bad:
+        raise ConfigError(f"unknown Jacobian blocks/outputs {bad}; blocks are {ALL_BLOCKS}, outputs {OUTPUTS}")
+    T_cam_world = np.asarray(T_cam_world, dtype=float)
+    if T_cam_world.shape != (4, 4) or not np.all(np.isfinite(T_cam_world)):
+        raise ConfigError("T_cam_world must be a finite 4x4 transform")
+    if frame_index is not None and not 0 <= frame_index < proxy.exposure.shape[0]:
+        raise ConfigError(f"frame_index {frame_index} outside the proxy's {proxy.exposure.shape[0]} exposures")
+    n_c = proxy.colors.shape[1]
+    if pixels is not None:
+        pixels = np.asarray(pixels, dtype=float).reshape(-1, 2)
+        if not np.all(np.isfinite(pixels)):
+            raise ConfigError("pixel samples must be finite")
+    n_s = camera.width * camera.height if pixels is None else pixels.shape[0]
+    gain, bias = (1.0, 0.0) if frame_index is None else (float(proxy.exposure[frame_index, 0]),
+                                                          float(proxy.exposure[frame_index, 1]))
+
+    vis = _project_visible(proxy, camera, T_cam_world, config)
+    if n_s == 0 or vis.ids.size == 0:
+        return _empty_output(proxy, n_s, n_c, bias, want_jacobians, blocks, outputs)
+    px = None if pixels is None else np.ascontiguousarray(pixels[:, 0])
+    py = None if pixels is None else np.ascontiguousarray(pixels[:, 1])
+    start, gauss, px, py = _pair_lists(vis, camera, px, py, config)
+    u = np.ascontiguousarray(vis.uv[:, 0])
+    v = np.ascontiguousarray(vis.uv[:, 1])
+    ca, cb, cc = (np.ascontiguousarray(vis.conic[:, j]) for j in range(3))
+    feat = np.ascontiguousarray(proxy.colors[vis.ids], dtype=float)
+    col_raw, dep, idep, acc, n_used, pair_a = _composite(
+        start, gauss, px, py, u, v, ca, cb, cc, vis.opac, vis.depth, feat, config.alpha_max, config.transmittance_min)
+    n_visible = int(np.unique(gauss).size) if gauss.size else 0
+    color = col_raw * gain + bias
+    pose_j: dict[str, np.ndarray] = {}
+    param_j: dict[str, sp.csr_matrix] = {}
+    if want_jacobians and outputs:
+        pose_j, param_j = _jacobians(proxy, camera, T_cam_world, config, vis, start, gauss, n_used, pair_a, px, py,
+                                     u, v, ca, cb, cc, feat, col_raw, dep, idep, acc, gain, frame_index, blocks, outputs)
+    return RenderOutput(color, dep, idep, acc, int(gauss.size), int(n_used.sum()), n_visible, pose_j, param_j)
+
+
+def _empty_output(proxy, n_s, n_c, bias, want_jacobians, blocks, outputs) -> RenderOutput:
+    pose_j, param_j = {}, {}
+    if want_jacobians:
+        n_params = proxy.n_params
+        for o in outputs:
+            rows = n_s * n_c if o == "color" else n_s
+            if "pose" in blocks:
+                pose_j[o] = np.zeros((rows, 6))
+            param_j[o] = sp.csr_matrix((rows, n_params))
+    z = np.zeros(n_s)
+    return RenderOutput(np.full((n_s, n_c), bias), z, z.copy(), z.copy(), 0, 0, 0, pose_j, param_j)
+
+
+def _jacobians(proxy, camera, T_cam_world, config, vis, start, gauss, n_used, pair_a, px, py, u, v, ca, cb, cc, feat,
+               col_raw, dep, idep, acc, gain, frame_index, blocks, outputs):
+    n_s, n_c = px.size, feat.shape[1]
+    slices = proxy.block_slices()
+    geo_names = ("means", "log_scales", "rotations")
+    geo_mask = np.array([b in blocks for b in geo_names])
+    off_geo = np.array([slices[b].start if b in blocks else -1 for b in geo_names], dtype=np.int64)
+    off_opac = slices["opacities"].start if "opacities" in blocks else -1
+    off_col = slices["colors"].start if "colors" in blocks else -1
+    off_exp = slices["exposure"].start if ("exposure" in blocks and frame_index is not None) else -1
+    want_pose = "pose" in blocks
+    jq = np.zeros((vis.ids.size, 6, 15))
+    if geo_mask.any() or want_pose:
+        # casadi Jacobians only for Gaussians that were actually composited
+        used_g = np.flatnonzero(_used_gaussians(start, gauss, n_used, vis.ids.size))
+        if used_g.size:
+            kernel = get_kernel(config.jit, config.n_threads)
+            ids = vis.ids[used_g]
+            proj = kernel.project(proxy.means[ids], proxy.log_scales[ids], proxy.rotations[ids], T_cam_world, camera,
+                                  config.dilation, want_jacobians=True)
+            jq[used_g] = proj.jacobian
+    per_pair_geo = 3 * int(geo_mask.sum()) + (1 if off_opac >= 0 else 0)
+    want = np.array([o in outputs for o in OUTPUTS])
+    indptr, data, indices, pose = [], [], [], []
+    for o_idx, name in enumerate(OUTPUTS):
+        if want[o_idx]:
+            if name == "color":
+                per_row = np.repeat(n_used * (per_pair_geo + (1 if off_col >= 0 else 0)) + (2 if off_exp >= 0 else 0), n_c)
+                rows = n_s * n_c
+            else:
+                per_row = n_used * per_pair_geo
+                rows = n_s
+            ip = np.zeros(rows + 1, dtype=np.int64)
+            np.cumsum(per_row, out=ip[1:])
+            indptr.append(ip)
+            data.append(np.empty(ip[-1]))
+            indices.append(np.empty(ip[-1], dtype=np.int32))
+            pose.append(np.zeros((rows, 6)) if want_pose else np.zeros((0, 6)))
+        else:
+            indptr.append(np.zeros(n_s * n_c + 1, dtype=np.int64))
+            data.append(np.empty(0))
+            indices.append(np.empty(0, dtype=np.int32))
+            pose.append(np.zeros((0, 6)))
+    _backward(start, gauss, n_used, pair_a, px, py, u, v, ca, cb, cc, vis.opac, vis.depth, feat, jq,
+              vis.ids.astype(np.int64), col_raw, dep, idep, acc, gain, want, geo_mask, off_geo, off_opac, off_col,
+              off_exp, -1 if frame_index is None else int(frame_index),
+              nb.typed.List(indptr), nb.typed.List(data), nb.typed.List(indices), nb.typed.List(pose))
+    pose_j, param_j = {}, {}
+    n_params = proxy.n_params
+    for o_idx, name in enumerate(OUTPUTS):
+        if not want[o_idx]:
+            continue
+        rows = n_s * n_c if name == "color" else n_s
+        param_j[name] = sp.csr_matrix((data[o_idx], indices[o_idx], indptr[o_idx]), shape=(rows, n_params))
+        if want_pose:
+            pose_j[name] = pose[o_idx]
+    return pose_j, param_j
