@@ -149,3 +149,19 @@ def evaluate_loss(e: np.ndarray, loss: Loss = "linear", f_scale: float = 1.0) ->
     z = (e / f_scale) ** 2
     r = rho(z, loss)
     return 0.5 * f_scale**2 * float(np.sum(r[0])), r[1]
+
+
+def curvature_weights(e: np.ndarray, loss: Loss = "linear", f_scale: float = 1.0) -> np.ndarray:
+    """Second-derivative factors ``rho'(z) + 2 z rho''(z)`` (m,), clipped at 0.
+
+    ``d^2/de^2 [0.5 f^2 rho((e/f)^2)]`` equals this factor: the exact curvature of the robust
+    cost along each whitened residual (scipy's ``J_scale^2``). It is what an M-estimator's
+    covariance needs (``psi'``), while IRLS steps use ``rho'`` alone. For ``huber`` it is 1 for
+    inliers and 0 for outliers.
+    """
+    e = np.asarray(e, dtype=float)
+    if not callable(loss) and loss == "linear":
+        return np.ones_like(e)
+    z = (e / f_scale) ** 2
+    r = rho(z, loss)
+    return np.clip(r[1] + 2.0 * z * r[2], 0.0, None)

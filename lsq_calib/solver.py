@@ -61,7 +61,7 @@ import scipy.sparse.linalg
 
 from lsq_calib.errors import ConfigError, DivergedError
 from lsq_calib.geometry import se3_exp, se3_log
-from lsq_calib.robust import Loss, check_loss, evaluate_loss
+from lsq_calib.robust import Loss, check_loss, curvature_weights, evaluate_loss
 
 logger = logging.getLogger(__name__)
 
@@ -369,6 +369,7 @@ class SolveResult:
     residuals : (m,) final unweighted residuals of all terms, concatenated.
     weights : (m,) ``1/sigma`` used for them.
     robust_weights : (m,) IRLS weights ``rho'(z)``.
+    robust_curvature : (m,) ``rho'(z) + 2 z rho''(z)`` (``psi'``, for M-estimator covariances).
     term_slices : term name -> its rows in the three arrays above.
     term_costs : term name -> its final robust cost.
     wall_time_s : seconds spent in solve.
@@ -391,6 +392,7 @@ class SolveResult:
     residuals: np.ndarray
     weights: np.ndarray
     robust_weights: np.ndarray
+    robust_curvature: np.ndarray
     term_slices: Mapping[str, slice]
     term_costs: Mapping[str, float]
     wall_time_s: float
@@ -1012,6 +1014,9 @@ def solve(
         residuals=concat(lin.r),
         weights=concat(lin.w),
         robust_weights=concat(lin.irls),
+        robust_curvature=concat(
+            [curvature_weights(w * r, t.loss, t.f_scale) for t, w, r in zip(problem.terms, lin.w, lin.r)]
+        ),
         term_slices=MappingProxyType(term_slices),
         term_costs=MappingProxyType(dict(zip(problem.term_names, lin.term_costs))),
         wall_time_s=wall,

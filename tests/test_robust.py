@@ -83,3 +83,20 @@ def test_callable_loss_and_errors() -> None:
         robust.check_loss("huber", 0.0)
     with pytest.raises(ConfigError, match="shape"):
         robust.rho(np.ones(3), lambda z: z)
+
+
+@pytest.mark.parametrize("loss", robust.LOSSES)
+def test_curvature_weights_match_scipy_jacobian_scale(loss: str, rng: np.random.Generator) -> None:
+    """rho' + 2 z rho'' is scipy's J_scale^2 (scale_for_robust_loss_function), before its EPS floor."""
+    e = rng.standard_normal(200) * 4.0
+    f_scale = 1.3
+    cost_fn = scipy_lsq.construct_loss_function(e.size, loss, f_scale)
+    if cost_fn is None:
+        expected = np.ones_like(e)
+    else:
+        r = cost_fn(e)
+        expected = np.clip(r[1] + 2 * r[2] * e**2, 0.0, None)
+    np.testing.assert_allclose(robust.curvature_weights(e, loss, f_scale), expected, rtol=1e-12, atol=1e-15)
+    if loss == "huber":
+        z = (e / f_scale) ** 2
+        np.testing.assert_allclose(robust.curvature_weights(e, loss, f_scale), np.where(z <= 1, 1.0, 0.0), atol=1e-12)
