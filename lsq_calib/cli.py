@@ -1,0 +1,87 @@
+"""Command line: parse arguments, call the pipeline, map known errors to messages and exit codes.
+
+Exit codes: 0 success, 1 other lsq_calib error, 2 bad input file/folder, 3 bad option or
+configuration, 4 degenerate data, 5 optimisation diverged, 130 interrupted.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from . import __version__
+from .errors import LsqCalibError
+from .initial import INIT_HELP
+
+EXIT_CODES_HELP = (
+    "exit codes: 0 ok, 1 other error, 2 bad input file or folder, 3 bad option, "
+    "4 degenerate data, 5 diverged, 130 interrupted"
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="lsq-calib",
+        description=(
+            "Targetless LiDAR-camera extrinsic calibration (T_cam_lidar) from a driving sequence. "
+            "Without --dataset it runs on the embedded synthetic street scene."
+        ),
+        epilog=EXIT_CODES_HELP,
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--version", action="version", version=f"lsq_calib {__version__}")
+    p.add_argument(
+        "--dataset",
+        choices=["synthetic", "kitti", "kitti-raw", "folder"],
+        default="synthetic",
+        help="kind of data: the built-in synthetic scene, KITTI odometry (--root, --seq), "
+        "a KITTI raw drive (--path DRIVE_DIR), or the generic folder format (--path DIR)",
+    )
+    p.add_argument("--seq", default="0", help="KITTI odometry sequence number (5 or 05)")
+    p.add_argument(
+        "--root",
+        type=Path,
+        default=None,
+        help="KITTI odometry root holding sequences/XX (default: $KITTI_ODOMETRY_ROOT)",
+    )
+    p.add_argument("--path", type=Path, default=None, help="folder of a KITTI raw drive or of the generic format")
+    p.add_argument("--frames", default=None, help="frame selection start:stop:step, e.g. 0:40:1 (default: all)")
+    p.add_argument("--camera", default="cam2", choices=["cam2", "cam3"], help="KITTI camera to calibrate")
+    p.add_argument("--init", default="auto", help=INIT_HELP)
+    p.add_argument("--seed", type=int, default=0, help="seed for random initial perturbations and pixel sampling")
+    p.add_argument("--out", type=Path, default=None, help="result folder (default: outputs/<dataset>-<time>)")
+    p.add_argument("--force", action="store_true", help="allow writing into an existing, non-empty result folder")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="show the log (-vv for debug)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``lsq-calib`` and ``python -m lsq_calib``; returns the exit code."""
+    args = build_parser().parse_args(argv)
+    level = logging.WARNING if args.verbose == 0 else logging.INFO if args.verbose == 1 else logging.DEBUG
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    from .pipeline import RunConfig, run
+
+    config = RunConfig(
+        dataset=args.dataset,
+        seq=args.seq,
+        root=args.root,
+        path=args.path,
+        frames=args.frames,
+        camera=args.camera,
+        init=args.init,
+        seed=args.seed,
+        out=args.out,
+        force=args.force,
+    )
+    try:
+        summary = run(config, show_progress=sys.stderr.isatty() or args.verbose > 0)
+    except LsqCalibError as exc:
+        print(f"lsq-calib: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print("lsq-calib: interrupted", file=sys.stderr)
+        return 130
+    print(summary.table())
+    return 0

@@ -1,0 +1,83 @@
+"""Parsing the user's choice of initial extrinsic (``--init``)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .datasets.base import Sequence
+from .errors import ConfigError, InputError
+from .geometry import is_rigid
+from .metrics import axis_aligned_extrinsic, perturb_extrinsic
+
+INIT_HELP = (
+    "initial T_cam_lidar: 'auto' (the dataset's own initial guess, else axis-aligned), "
+    "'axis-aligned' (camera axes aligned with the LiDAR's, zero translation), "
+    "'perturb:DEG,M' (ground truth turned by exactly DEG degrees about a random axis and moved "
+    "by exactly M metres; needs a ground truth; seeded by --seed), 'gt' (the ground truth), "
+    "or a file holding a 4x4 matrix (JSON/YAML nested list or 16 numbers, or text)"
+)
+
+
+def read_transform_file(path: str | Path) -> np.ndarray:
+    """A 4x4 rigid transform from JSON/YAML (nested list, 16 numbers, or a mapping with key
+    ``T_cam_lidar``) or plain text (16 or 12 numbers, row-major)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "extrinsic file not found")
+    text = path.read_text()
+    try:
+        if path.suffix.lower() in (".json",):
+            data = json.loads(text)
+        elif path.suffix.lower() in (".yaml", ".yml"):
+            import yaml
+
+            data = yaml.safe_load(text)
+        else:
+            data = [float(x) for x in text.replace(",", " ").split()]
+    except Exception as exc:
+        raise InputError(path, f"cannot parse extrinsic ({exc.__class__.__name__})") from None
+    if isinstance(data, dict):
+        if "T_cam_lidar" not in data:
+            raise InputError(path, "extrinsic mapping lacks the key 'T_cam_lidar'")
+        data = data["T_cam_lidar"]
+    try:
+        arr = np.asarray(data, dtype=float).ravel()
+    except (TypeError, ValueError):
+        raise InputError(path, "extrinsic must be 16 (or 12) numbers") from None
+    if arr.size == 12:
+        arr = np.r_[arr, 0.0, 0.0, 0.0, 1.0]
+    if arr.size != 16:
+        raise InputError(path, f"extrinsic must be 16 (or 12) numbers, found {arr.size}")
+    T = arr.reshape(4, 4)
+    if not is_rigid(T, atol=1e-4):
+        raise InputError(path, "extrinsic is not a rigid transform (rotation not orthonormal or last row not 0 0 0 1)")
+    return T
+
+
+def resolve_initial_extrinsic(spec: str, sequence: Sequence, seed: int) -> tuple[np.ndarray, str]:
+    """The initial ``T_cam_lidar`` (4, 4) for ``--init`` and a description of where it came from."""
+    spec = (spec or "auto").strip()
+    if spec == "auto":
+        if sequence.T_cam_lidar_init is not None:
+            return np.asarray(sequence.T_cam_lidar_init, float), "dataset initial guess"
+        return axis_aligned_extrinsic(), "axis-aligned (dataset has no initial guess)"
+    if spec == "axis-aligned":
+        return axis_aligned_extrinsic(), "axis-aligned"
+    if spec in ("gt", "perturb") or spec.startswith("perturb:"):
+        if sequence.T_cam_lidar_gt is None:
+            raise ConfigError(f"--init {spec} needs a ground-truth extrinsic, and {sequence.name} has none")
+        if spec == "gt":
+            return np.asarray(sequence.T_cam_lidar_gt, float), "ground truth"
+        try:
+            deg_text, m_text = spec.split(":", 1)[1].split(",")
+            deg, metres = float(deg_text), float(m_text)
+        except (IndexError, ValueError):
+            raise ConfigError(f"--init '{spec}' must look like perturb:DEG,M, e.g. perturb:2,0.2") from None
+        T0 = perturb_extrinsic(sequence.T_cam_lidar_gt, deg, metres, np.random.default_rng(seed))
+        return T0, f"ground truth perturbed by {deg:g} deg / {metres:g} m (seed {seed})"
+    path = Path(spec)
+    if not path.exists():
+        raise ConfigError(f"--init '{spec}' is neither a known mode nor an existing file ({INIT_HELP})")
+    return read_transform_file(path), f"file {path}"
