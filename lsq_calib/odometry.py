@@ -131,6 +131,20 @@ class OdometryResult:
     conditioning: np.ndarray = field(default_factory=lambda: np.zeros(0))
     seconds: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
+    def __post_init__(self) -> None:
+        T = np.asarray(self.T_world_lidar, dtype=float)
+        n = len(T)
+        if T.shape != (n, 4, 4):
+            raise ValueError(f"T_world_lidar must be (N, 4, 4), got {T.shape}")
+        object.__setattr__(self, "T_world_lidar", T)
+        for name in ("fitness", "inlier_rmse", "conditioning", "seconds"):
+            values = np.asarray(getattr(self, name), dtype=float)
+            if name in ("conditioning", "seconds") and values.size == 0:
+                values = np.full(n, np.nan)
+            if values.shape != (n,):
+                raise ValueError(f"{name} must be ({n},) like the poses, got {values.shape}")
+            object.__setattr__(self, name, values)
+
     def __len__(self) -> int:
         return len(self.T_world_lidar)
 

@@ -16,7 +16,8 @@ Writes, under ``--out``:
 * ``odometry_map_no_motion_frame0.png``: the same map with every pose the identity, which shows
   what missing or wrong poses look like;
 * ``odometry_crops_frame0.png``: enlarged crops of the three, stacked for comparison;
-* the odometry cache ``odometry_poses.npz``.
+* ``odometry_map_bev.png``: a top view of the non-ground map (poles should be dots, walls lines);
+* the odometry cache ``odometry_poses.npz`` and the effective ``odometry_config.json``.
 
 Prints per-frame fitness and inlier RMSE, their median and max, the path length and the time
 per frame.
@@ -28,10 +29,12 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -133,7 +136,8 @@ def free_space_votes(
         inside = (eq >= 0) & (eq < n_el)
         measured = np.full(len(p_world), np.inf)
         measured[inside] = image[eq[inside] * azimuth_bins + aq[inside]]
-        votes += np.isfinite(measured) & (rq < measured - margin - relative_margin * measured)
+        seen = np.isfinite(measured)
+        votes[seen] += rq[seen] < measured[seen] * (1.0 - relative_margin) - margin
     return votes
 
 
@@ -243,10 +247,17 @@ def main(argv: list[str] | None = None) -> int:
             f"{i:5d} {result.fitness[i]:8.3f} {result.inlier_rmse[i]:7.3f} "
             f"{result.conditioning[i]:9.2e} {steps[i]:7.3f} {result.seconds[i]:5.2f}"
         )
-    print(f"fitness: median {np.nanmedian(result.fitness):.3f}, min {np.nanmin(result.fitness):.3f}")
+    print(
+        f"fitness: median {np.nanmedian(result.fitness):.3f}, min {np.nanmin(result.fitness):.3f}, "
+        f"max {np.nanmax(result.fitness):.3f}"
+    )
     print(f"inlier RMSE: median {np.nanmedian(result.inlier_rmse):.3f} m, max {np.nanmax(result.inlier_rmse):.3f} m")
     print(f"path length: {result.path_length:.2f} m over {len(result)} frames")
-    print(f"time: {np.mean(result.seconds):.2f} s/frame (odometry as computed), this run {wall:.1f} s incl. cache/IO")
+    print(
+        f"time per frame: mean {np.mean(result.seconds):.2f} s, median {np.median(result.seconds):.2f} s, "
+        f"max {np.max(result.seconds):.2f} s (when the poses were computed); this run {wall:.1f} s incl. cache and IO"
+    )
+    (args.out / "odometry_config.json").write_text(json.dumps(asdict(config), indent=2) + "\n")
 
     scans = [seq.scan(i) for i in range(len(seq))]
     T_world_lidar = result.T_world_lidar

@@ -130,6 +130,26 @@ def test_huber_kernel_also_recovers(synthetic_scans):
     assert err_t.max() < 0.01 and err_r.max() < 0.05
 
 
+def test_moving_truck_rejected_by_robust_kernel():
+    """A truck overtaking the sensor must not drag the pose; a near-quadratic loss lets it."""
+    rng = np.random.default_rng(11)
+    T_true = synthetic_trajectory(6)
+    scans = []
+    for i, T in enumerate(T_true):
+        truck = _box(rng, (4.0 + 1.2 * i, -4.5 + 0.05 * i), (10.0, 2.5, 3.2), 0.05, 40.0)  # 12 m/s
+        p_lidar = transform_points(se3_inverse(T), np.vstack([synthetic_world(rng), truck]))
+        p_lidar = p_lidar[np.linalg.norm(p_lidar, axis=1) < 40.0]
+        p_lidar = p_lidar[rng.choice(len(p_lidar), 40000, replace=False)] + rng.normal(scale=0.003, size=(40000, 3))
+        scans.append(np.hstack([p_lidar, np.zeros((40000, 1))]))
+    robust = estimate_lidar_poses(scans)
+    quadratic = estimate_lidar_poses(scans, OdometryConfig(kernel="huber", kernel_scales=(100.0, 100.0)))
+    err_robust, _ = _relative_errors(robust.T_world_lidar, T_true)
+    err_quadratic, _ = _relative_errors(quadratic.T_world_lidar, T_true)
+    # Measured: Tukey 2.2 mm, quadratic 6.2 mm at frame 5.
+    assert err_robust.max() < 0.005, err_robust
+    assert err_quadratic.max() > 1.8 * err_robust.max(), (err_quadratic, err_robust)
+
+
 # --------------------------------------------------------------------------- (b) real KITTI sample
 @pytest.mark.kitti
 def test_kitti_sample_first_frames(kitti_sample: Path):
@@ -237,6 +257,8 @@ def test_result_save_load_roundtrip(tmp_path, rng):
         np.testing.assert_array_equal(getattr(loaded, name), getattr(result, name))
     with pytest.raises(InputError):
         OdometryResult.load(tmp_path / "missing.npz")
+    with pytest.raises(ValueError, match="fitness"):
+        OdometryResult(T_world_lidar=T, fitness=np.zeros(3), inlier_rmse=np.zeros(4))
 
 
 # --------------------------------------------------------------------------- (d) failure modes
