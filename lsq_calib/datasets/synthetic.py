@@ -1,0 +1,563 @@
+"""Synthetic driving sequences with exact ground truth, rendered by ray casting (open3d).
+
+A street world of triangle meshes with procedural textures (:mod:`.synthetic_scene`), an ego
+rig driving through it at 10 Hz, a spinning multi-beam LiDAR and a pinhole camera. Both sensors
+are ray cast against the same meshes at the frame's time, so the extrinsic, the poses, the scans
+and the images agree exactly (up to the optional noise the config asks for). Our own Gaussian
+renderer is never used here: the synthetic world must be independent of the thing it tests.
+
+Output layout (KITTI odometry, read back by :func:`lsq_calib.datasets.kitti.load_kitti_odometry`)::
+
+    out_dir/
+      sequences/00/image_2/000000.png ...   RGB 8-bit
+      sequences/00/velodyne/000000.bin ...  float32 (x, y, z, intensity), LiDAR frame, metres
+      sequences/00/calib.txt                P0..P3 = K [I | t_i], Tr = T_cam0_lidar (3x4 each)
+      sequences/00/times.txt                seconds
+      poses/00.txt                          T_world_cam0 = T_world_lidar @ inv(Tr)
+      ground_truth.json                     T_cam_lidar, T_world_lidar per frame, config, ...
+
+Default rig (KITTI 2011_09_26, hard-coded from the shared sample's ``calib.txt``)
+---------------------------------------------------------------------------------
+``Tr`` (velodyne -> rectified cam0) and the cam2 offset ``t2 = inv(K2) P2[:, 3]`` are KITTI's
+numbers; ``Tr``'s rotation is re-orthonormalised (KITTI's is off by ~5e-8) so that the truth is an
+exact rigid transform. ``T_cam_lidar = [I | t2] @ Tr``: LiDAR x forward, y left, z up; camera x
+right, y down, z forward; the camera centre sits at about (0.270, 0.058, -0.072) m in the LiDAR
+frame. Intrinsics are KITTI's rectified ``K`` (1242 x 375), scaled by ``image_scale``.
+
+Simplifications (say them when results are compared with real data): the LiDAR fires all its
+rays at the frame instant (no rolling sweep, i.e. perfectly de-skewed), the camera is a global
+shutter exposed at the same instant, there is no lens distortion and no ego-car body.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+import time
+import uuid
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from ..camera import Camera
+from ..errors import ConfigError, InputError
+from ..geometry import is_rigid, se3_inverse
+from .base import Sequence
+from .io import write_poses_txt
+from .synthetic_scene import LANE_WIDTH, RoadPath, World, build_world
+
+log = logging.getLogger(__name__)
+
+GENERATOR_VERSION = "1"
+CACHE_ENV = "LSQ_CALIB_CACHE"
+SEQUENCE = "00"
+
+# KITTI 2011_09_26 rectified calibration (shared sample sequences/00/calib.txt).
+KITTI_K = np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.854], [0.0, 0.0, 1.0]])
+KITTI_IMAGE_SIZE = (1242, 375)
+KITTI_P_COLUMN4 = {  # P_i[:, 3] = K t_i
+    0: np.array([0.0, 0.0, 0.0]),
+    1: np.array([-387.5744, 0.0, 0.0]),
+    2: np.array([44.85728, 0.2163791, 0.002745884]),
+    3: np.array([-339.5242, 2.199936, 0.002729905]),
+}
+KITTI_TR = np.array(
+    [
+        [2.347736981471e-04, -9.999441545438e-01, -1.056347781105e-02, -2.796816941295e-03],
+        [1.044940741659e-02, 1.056535364138e-02, -9.998895741176e-01, -7.510879138296e-02],
+        [9.999453885620e-01, 1.243653783865e-04, 1.045130299567e-02, -2.721327964059e-01],
+    ]
+)
+
+_NUMBER_FORMAT = "%.12e"
+
+
+# --------------------------------------------------------------------------------------- config
+@dataclass(frozen=True)
+class SyntheticConfig:
+    """Everything that defines a synthetic sequence; equal configs give byte-identical output.
+
+    Attributes
+    ----------
+    seed : scene layout, colours, textures, body sway, sensor noise.
+    n_frames : number of frames, at ``frame_rate_hz``.
+    frame_rate_hz : frame rate (KITTI: 10 Hz).
+    speed_mps : ego speed along the road centre line, m/s.
+    trajectory : ``"mixed"`` (straight for the first half of the distance, then a left curve of
+        ``curve_radius_m``) or ``"straight"``.
+    curve_radius_m : radius of the road centre line in the curve, m.
+    scene : ``"street"`` (facades with recessed windows, kerbs, pavements, poles, signs, trees,
+        parked cars, crates) or ``"open_road"`` (flat road in grass with a few poles).
+    body_motion_deg : amplitude of the smooth roll/pitch sway of the car body, degrees (0: planar
+        motion). The height bobs by ``body_motion_deg * 0.03`` m.
+    image_scale : camera resolution relative to KITTI's 1242 x 375 (0.5 -> 621 x 188).
+    supersample : ``k``: k x k rays per pixel (anti-aliasing).
+    exposure_gain_sigma, exposure_bias_sigma : per-frame exposure ``I = gain * L + bias`` with
+        ``gain ~ 1 + N(0, sigma_g)`` and ``bias ~ N(0, sigma_b)`` (grey levels of 255).
+    pixel_noise_sigma : Gaussian pixel noise, grey levels of 255.
+    lidar_beams : 64 (HDL-64E-like, +2 to -24.9 deg), 32 (HDL-32E-like) or 16 (VLP-16-like).
+    lidar_azimuth_step_deg : horizontal angular step, degrees (HDL-64E: ~0.17).
+    lidar_max_range_m, lidar_min_range_m : returns outside are dropped, m.
+    lidar_height_m : LiDAR height above the road, m.
+    lidar_range_noise_m : sigma of Gaussian range noise, m.
+    lidar_dropout : probability that a return is lost.
+    n_moving_cars : cars driving on the road (even ones oncoming in the left lane, odd ones ahead
+        in the ego lane, never slower than the ego + 1 m/s).
+    moving_car_speed_mps : their speed, m/s.
+    T_cam_lidar : row-major 16 numbers of a custom rigid extrinsic; ``None``: the KITTI rig.
+    """
+
+    seed: int = 0
+    n_frames: int = 20
+    frame_rate_hz: float = 10.0
+    speed_mps: float = 8.0
+    trajectory: str = "mixed"
+    curve_radius_m: float = 30.0
+    scene: str = "street"
+    body_motion_deg: float = 0.3
+    image_scale: float = 0.5
+    supersample: int = 2
+    exposure_gain_sigma: float = 0.0
+    exposure_bias_sigma: float = 0.0
+    pixel_noise_sigma: float = 0.0
+    lidar_beams: int = 64
+    lidar_azimuth_step_deg: float = 0.17
+    lidar_max_range_m: float = 80.0
+    lidar_min_range_m: float = 1.0
+    lidar_height_m: float = 1.73
+    lidar_range_noise_m: float = 0.0
+    lidar_dropout: float = 0.0
+    n_moving_cars: int = 0
+    moving_car_speed_mps: float = 10.0
+    T_cam_lidar: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        def need(ok: bool, what: str) -> None:
+            if not ok:
+                raise ConfigError(f"SyntheticConfig: {what}")
+
+        need(self.n_frames >= 1, f"n_frames must be >= 1, got {self.n_frames}")
+        need(self.frame_rate_hz > 0, f"frame_rate_hz must be > 0, got {self.frame_rate_hz}")
+        need(self.speed_mps >= 0, f"speed_mps must be >= 0, got {self.speed_mps}")
+        need(self.trajectory in ("mixed", "straight"), f"trajectory must be 'mixed' or 'straight', got '{self.trajectory}'")
+        need(self.curve_radius_m >= 10.0, f"curve_radius_m must be >= 10 m, got {self.curve_radius_m}")
+        need(self.scene in ("street", "open_road"), f"scene must be 'street' or 'open_road', got '{self.scene}'")
+        need(0.05 <= self.image_scale <= 2.0, f"image_scale must be in [0.05, 2], got {self.image_scale}")
+        need(1 <= self.supersample <= 4, f"supersample must be 1..4, got {self.supersample}")
+        need(self.lidar_beams in (16, 32, 64), f"lidar_beams must be 16, 32 or 64, got {self.lidar_beams}")
+        need(0.05 <= self.lidar_azimuth_step_deg <= 5.0, f"lidar_azimuth_step_deg must be in [0.05, 5], got {self.lidar_azimuth_step_deg}")
+        need(0 < self.lidar_min_range_m < self.lidar_max_range_m, "need 0 < lidar_min_range_m < lidar_max_range_m")
+        need(0.3 <= self.lidar_height_m <= 5.0, f"lidar_height_m must be in [0.3, 5], got {self.lidar_height_m}")
+        need(0.0 <= self.lidar_dropout < 1.0, f"lidar_dropout must be in [0, 1), got {self.lidar_dropout}")
+        for name in ("exposure_gain_sigma", "exposure_bias_sigma", "pixel_noise_sigma", "lidar_range_noise_m", "body_motion_deg"):
+            need(getattr(self, name) >= 0, f"{name} must be >= 0")
+        need(self.n_moving_cars >= 0, "n_moving_cars must be >= 0")
+        need(self.moving_car_speed_mps >= 0, "moving_car_speed_mps must be >= 0")
+        if self.T_cam_lidar is not None:
+            T = np.asarray(self.T_cam_lidar, dtype=float)
+            need(T.size == 16, f"T_cam_lidar needs 16 numbers (row-major 4x4), got {T.size}")
+            need(is_rigid(T.reshape(4, 4)), "T_cam_lidar must be a rigid transform")
+            object.__setattr__(self, "T_cam_lidar", tuple(float(x) for x in T.ravel()))
+
+    def hash(self) -> str:
+        """Stable 16-hex-digit key of this config and the generator version (cache folder name)."""
+        payload = json.dumps({"version": GENERATOR_VERSION, "config": asdict(self)}, sort_keys=True)
+        return hashlib.sha256(payload.encode()).hexdigest()[:16]
+
+
+#: Ready-made hard and easy cases; ``replace(PRESETS[name], seed=...)`` for variations.
+PRESETS: dict[str, SyntheticConfig] = {
+    "default": SyntheticConfig(),
+    "realistic": SyntheticConfig(
+        lidar_range_noise_m=0.02, lidar_dropout=0.05, exposure_gain_sigma=0.08, exposure_bias_sigma=4.0,
+        pixel_noise_sigma=2.0, n_moving_cars=2,
+    ),
+    "dynamic": SyntheticConfig(n_moving_cars=3),
+    "degenerate_straight": SyntheticConfig(trajectory="straight", scene="open_road", body_motion_deg=0.0),
+    "sparse16": SyntheticConfig(lidar_beams=16, lidar_azimuth_step_deg=0.2),
+}
+
+
+# --------------------------------------------------------------------------------------- rig
+def _fmt(values: np.ndarray) -> str:
+    return " ".join(_NUMBER_FORMAT % v for v in np.asarray(values, float).ravel())
+
+
+def _roundtrip(values: np.ndarray) -> np.ndarray:
+    """Values as they read back from the calibration text (so the truth matches the files exactly)."""
+    arr = np.asarray(values, float)
+    return np.array([float(x) for x in _fmt(arr).split()]).reshape(arr.shape)
+
+
+def _orthonormalise(R: np.ndarray) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(R)
+    R_out = U @ Vt
+    if np.linalg.det(R_out) < 0:
+        U[:, -1] *= -1
+        R_out = U @ Vt
+    return R_out
+
+
+@dataclass(frozen=True)
+class Rig:
+    """Sensor rig of a synthetic sequence.
+
+    Attributes
+    ----------
+    camera : intrinsics of camera 2 (KITTI K scaled by ``image_scale``).
+    T_cam_lidar : (4, 4) the ground truth, ``[I | t2] @ Tr``.
+    Tr : (4, 4) ``T_cam0_lidar`` as written to ``calib.txt``.
+    projections : ``P0..P3`` (3, 4) as written to ``calib.txt``.
+    """
+
+    camera: Camera
+    T_cam_lidar: np.ndarray
+    Tr: np.ndarray
+    projections: dict[int, np.ndarray]
+
+
+def make_rig(config: SyntheticConfig) -> Rig:
+    """The KITTI-like rig of ``config`` (or its custom ``T_cam_lidar``), exactly as the files store it."""
+    width, height = KITTI_IMAGE_SIZE
+    camera = Camera.from_K(KITTI_K, width, height).scaled(config.image_scale)
+    K = camera.K
+    t_cams = {i: np.linalg.solve(KITTI_K, col) for i, col in KITTI_P_COLUMN4.items()}
+    t_cams = {i: _roundtrip(t) for i, t in t_cams.items()}
+    cam2_from_cam0 = np.eye(4)
+    cam2_from_cam0[:3, 3] = t_cams[2]
+    if config.T_cam_lidar is None:
+        Tr = np.eye(4)
+        Tr[:3, :3] = _orthonormalise(KITTI_TR[:, :3])
+        Tr[:3, 3] = KITTI_TR[:, 3]
+    else:
+        Tr = se3_inverse(cam2_from_cam0) @ np.asarray(config.T_cam_lidar, float).reshape(4, 4)
+    Tr[:3, :4] = _roundtrip(Tr[:3, :4])
+    projections = {i: _roundtrip(K @ np.hstack([np.eye(3), t[:, None]])) for i, t in t_cams.items()}
+    # the truth as a reader computes it from the written numbers: [I | inv(K2) P2[:, 3]] @ Tr
+    T_cam2_cam0 = np.eye(4)
+    T_cam2_cam0[:3, 3] = np.linalg.solve(projections[2][:, :3], projections[2][:, 3])
+    return Rig(camera=camera, T_cam_lidar=T_cam2_cam0 @ Tr, Tr=Tr, projections=projections)
+
+
+# --------------------------------------------------------------------------------------- motion
+def road_path(config: SyntheticConfig) -> RoadPath:
+    """Centre line of the road: straight, or straight then a left arc (<= 80 deg) then straight."""
+    distance = config.speed_mps * max(config.n_frames - 1, 1) / config.frame_rate_hz
+    if config.trajectory == "straight":
+        return RoadPath(((1000.0, 0.0),))
+    straight = max(0.5 * distance, 2.0)
+    arc = config.curve_radius_m * np.radians(80.0)
+    return RoadPath(((straight, 0.0), (arc, 1.0 / config.curve_radius_m), (1000.0, 0.0)))
+
+
+EGO_LANE_D = -LANE_WIDTH / 2.0  # right-hand traffic: the ego drives in the right lane
+
+
+def ego_trajectory(config: SyntheticConfig, path: RoadPath | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Timestamps (N,) s and LiDAR poses ``T_world_lidar`` (N, 4, 4) of the ego drive.
+
+    The LiDAR sits ``lidar_height_m`` above the road in the ego lane, x along the lane, with a
+    smooth roll/pitch sway of ``body_motion_deg`` (phases from the seed).
+    """
+    path = path or road_path(config)
+    times = np.arange(config.n_frames) / config.frame_rate_hz
+    s = config.speed_mps * times
+    xy, heading = path.pose(s)
+    left = np.stack([-np.sin(heading), np.cos(heading)], axis=1)
+    pos = xy + EGO_LANE_D * left
+    rng = np.random.default_rng([config.seed, 3])
+    phase = rng.uniform(0, 2 * np.pi, 3)
+    amp = np.radians(config.body_motion_deg)
+    roll = amp * np.sin(2 * np.pi * 0.7 * times + phase[0])
+    pitch = amp * np.sin(2 * np.pi * 1.1 * times + phase[1])
+    bob = 0.03 * config.body_motion_deg * np.sin(2 * np.pi * 1.6 * times + phase[2])
+    T = np.tile(np.eye(4), (config.n_frames, 1, 1))
+    for i in range(config.n_frames):
+        cz, sz = np.cos(heading[i]), np.sin(heading[i])
+        cy, sy = np.cos(pitch[i]), np.sin(pitch[i])
+        cx, sx = np.cos(roll[i]), np.sin(roll[i])
+        Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+        Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+        Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+        T[i, :3, :3] = Rz @ Ry @ Rx
+        T[i, :3, 3] = [pos[i, 0], pos[i, 1], config.lidar_height_m + bob[i]]
+    return times, T
+
+
+def moving_car_specs(config: SyntheticConfig) -> tuple[tuple[float, float, float], ...]:
+    """``(s0 m, d m, speed m/s)`` of each moving car (see :class:`SyntheticConfig`)."""
+    distance = config.speed_mps * max(config.n_frames - 1, 1) / config.frame_rate_hz
+    specs = []
+    for k in range(config.n_moving_cars):
+        if k % 2 == 0:  # oncoming in the left lane, meeting the ego during the sequence
+            specs.append((0.5 * distance + 25.0 + 15.0 * (k // 2), -EGO_LANE_D, -config.moving_car_speed_mps))
+        else:  # ahead in the ego lane, pulling away
+            speed = max(config.moving_car_speed_mps, config.speed_mps + 1.0)
+            specs.append((12.0 + 9.0 * (k // 2), EGO_LANE_D, speed))
+    return tuple(specs)
+
+
+def lidar_elevations_deg(beams: int) -> np.ndarray:
+    """Beam elevation angles (beams,), degrees, top to bottom."""
+    if beams == 64:  # HDL-64E: two blocks, denser above
+        return np.concatenate([np.linspace(2.0, -8.33, 32), np.linspace(-8.87, -24.9, 32)])
+    if beams == 32:
+        return np.linspace(10.67, -30.67, 32)
+    if beams == 16:
+        return np.linspace(15.0, -15.0, 16)
+    raise ConfigError(f"lidar_beams must be 16, 32 or 64, got {beams}")
+
+
+def lidar_directions(config: SyntheticConfig) -> np.ndarray:
+    """Unit ray directions (B * A, 3) in the LiDAR frame, azimuth-major (one column per firing)."""
+    el = np.radians(lidar_elevations_deg(config.lidar_beams))
+    az = np.radians(np.arange(0.0, 360.0, config.lidar_azimuth_step_deg))
+    A, E = np.meshgrid(az, el, indexing="ij")
+    return np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], axis=-1).reshape(-1, 3)
+
+
+def camera_directions(camera: Camera, supersample: int) -> np.ndarray:
+    """Unit ray directions (H * W * k * k, 3) in the camera frame, pixel-major, k x k sub-pixel grid."""
+    k = supersample
+    offsets = (np.arange(k) + 0.5) / k - 0.5
+    v, u, dv, du = np.meshgrid(np.arange(camera.height), np.arange(camera.width), offsets, offsets, indexing="ij")
+    uv = np.stack([(u + du).ravel(), (v + dv).ravel()], axis=1).astype(float)
+    xy = camera.undistort_normalized(uv)
+    d = np.column_stack([xy, np.ones(len(xy))])
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def rotate(R_a_b: np.ndarray, v_b: np.ndarray) -> np.ndarray:
+    """Vectors (N, 3) rotated by ``R_a_b`` (3, 3) (einsum: much faster than ``@`` for tall arrays here)."""
+    return np.einsum("ij,nj->ni", R_a_b, v_b)
+
+
+def luminance(rgb: np.ndarray) -> np.ndarray:
+    """Rec. 601 luma of RGB (N, 3) -> (N,)."""
+    return rgb @ np.array([0.299, 0.587, 0.114], dtype=rgb.dtype)
+
+
+# --------------------------------------------------------------------------------------- the drive
+@dataclass
+class SyntheticDrive:
+    """World, rig and trajectory of one config; renders any frame on demand.
+
+    Attributes
+    ----------
+    config, world, rig : what :func:`build_drive` made.
+    timestamps : (N,) s. T_world_lidar : (N, 4, 4) LiDAR poses in the world (road) frame.
+    exposures : (N, 2) per-frame ``(gain, bias)``, bias in [0, 1] units.
+    """
+
+    config: SyntheticConfig
+    world: World
+    rig: Rig
+    timestamps: np.ndarray
+    T_world_lidar: np.ndarray
+    exposures: np.ndarray
+    _lidar_dirs: np.ndarray = field(repr=False, default=None)
+    _cam_dirs: np.ndarray = field(repr=False, default=None)
+
+    @property
+    def T_world_cam(self) -> np.ndarray:
+        """(N, 4, 4) camera-2 poses ``T_world_lidar @ inv(T_cam_lidar)``."""
+        return self.T_world_lidar @ se3_inverse(self.rig.T_cam_lidar)
+
+    def render_scan(self, i: int, with_noise: bool = True) -> np.ndarray:
+        """Scan of frame ``i``: (M, 4) float32 ``x, y, z`` (m, LiDAR frame) and intensity (albedo luma)."""
+        cfg = self.config
+        if self._lidar_dirs is None:
+            self._lidar_dirs = lidar_directions(cfg)
+        d_lidar = self._lidar_dirs
+        T = self.T_world_lidar[i]
+        d_world = rotate(T[:3, :3], d_lidar)
+        hits = self.world.cast(T[:3, 3], d_world, self.timestamps[i])
+        r = hits.distance
+        keep = hits.hit & (r <= cfg.lidar_max_range_m) & (r >= cfg.lidar_min_range_m)
+        intensity = luminance(self.world.albedo(hits))
+        if with_noise:
+            rng = np.random.default_rng([cfg.seed, 4, i])
+            if cfg.lidar_range_noise_m > 0:
+                r = r + rng.normal(0.0, cfg.lidar_range_noise_m, size=r.shape)
+            if cfg.lidar_dropout > 0:
+                keep &= rng.random(r.shape) >= cfg.lidar_dropout
+        p_lidar = d_lidar[keep] * r[keep, None]
+        return np.column_stack([p_lidar, intensity[keep]]).astype(np.float32)
+
+    def camera_rays(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """World origin (3,) and unit directions (H * W * k * k, 3) of frame ``i``'s camera rays."""
+        if self._cam_dirs is None:
+            self._cam_dirs = camera_directions(self.rig.camera, self.config.supersample)
+        T = self.T_world_cam[i]
+        return T[:3, 3].copy(), rotate(T[:3, :3], self._cam_dirs)
+
+    def render_radiance(self, i: int) -> np.ndarray:
+        """Noise-free radiance image (H, W, 3) float32 in [0, 1] of frame ``i`` (box-filtered sub-pixels)."""
+        cam = self.rig.camera
+        origin, d_world = self.camera_rays(i)
+        hits = self.world.cast(origin, d_world, self.timestamps[i])
+        rad = self.world.radiance(hits, d_world)
+        k2 = self.config.supersample**2
+        return rad.reshape(cam.height, cam.width, k2, 3).mean(axis=2)
+
+    def render_image(self, i: int) -> np.ndarray:
+        """RGB uint8 image (H, W, 3) of frame ``i`` with its exposure and pixel noise."""
+        gain, bias = self.exposures[i]
+        img = gain * self.render_radiance(i) + bias
+        if self.config.pixel_noise_sigma > 0:
+            rng = np.random.default_rng([self.config.seed, 5, i])
+            img = img + rng.normal(0.0, self.config.pixel_noise_sigma / 255.0, size=img.shape)
+        return np.clip(np.rint(img * 255.0), 0, 255).astype(np.uint8)
+
+
+def build_drive(config: SyntheticConfig = SyntheticConfig()) -> SyntheticDrive:
+    """World, rig, trajectory and exposures of ``config`` (deterministic; nothing is rendered yet)."""
+    path = road_path(config)
+    times, T_world_lidar = ego_trajectory(config, path)
+    distance = config.speed_mps * times[-1]
+    world = build_world(
+        config.seed,
+        path,
+        s_min=-45.0,
+        s_max=distance + config.lidar_max_range_m + 15.0,
+        kind=config.scene,
+        ego_lane_d=EGO_LANE_D,
+        ego_s_range=(0.0, distance),
+        moving_cars=moving_car_specs(config),
+    )
+    rng = np.random.default_rng([config.seed, 6])
+    gains = 1.0 + config.exposure_gain_sigma * rng.standard_normal(config.n_frames)
+    gains = np.clip(gains, 0.3, 3.0)
+    biases = config.exposure_bias_sigma / 255.0 * rng.standard_normal(config.n_frames)
+    return SyntheticDrive(config, world, make_rig(config), times, T_world_lidar, np.column_stack([gains, biases]))
+
+
+# --------------------------------------------------------------------------------------- files
+def _write_calib(path: Path, rig: Rig) -> None:
+    lines = [f"P{i}: {_fmt(rig.projections[i])}" for i in range(4)]
+    lines.append(f"Tr: {_fmt(rig.Tr[:3, :4])}")
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _write_png(path: Path, rgb: np.ndarray) -> None:
+    import cv2
+
+    if not cv2.imwrite(str(path), np.ascontiguousarray(rgb[:, :, ::-1])):
+        raise InputError(path, "cannot write image")
+
+
+def generate_synthetic(config: SyntheticConfig, out_dir: str | Path) -> Path:
+    """Render the sequence of ``config`` into ``out_dir`` (KITTI odometry layout, see module doc).
+
+    ``ground_truth.json`` is written last, so its presence marks a complete dataset. Existing files
+    of the same names are overwritten. Returns ``out_dir``.
+    """
+    out_dir = Path(out_dir)
+    t_start = time.perf_counter()
+    drive = build_drive(config)
+    seq = out_dir / "sequences" / SEQUENCE
+    (seq / "image_2").mkdir(parents=True, exist_ok=True)
+    (seq / "velodyne").mkdir(parents=True, exist_ok=True)
+    (out_dir / "poses").mkdir(parents=True, exist_ok=True)
+    _write_calib(seq / "calib.txt", drive.rig)
+    (seq / "times.txt").write_text("".join(f"{t:.6e}\n" for t in drive.timestamps))
+    write_poses_txt(out_dir / "poses" / f"{SEQUENCE}.txt", drive.T_world_lidar @ se3_inverse(drive.rig.Tr))
+    n_points = []
+    for i in range(config.n_frames):
+        scan = drive.render_scan(i)
+        scan.tofile(seq / "velodyne" / f"{i:06d}.bin")
+        _write_png(seq / "image_2" / f"{i:06d}.png", drive.render_image(i))
+        n_points.append(len(scan))
+    cam = drive.rig.camera
+    truth = {
+        "generator": "lsq_calib.datasets.synthetic",
+        "generator_version": GENERATOR_VERSION,
+        "config": asdict(config),
+        "config_hash": config.hash(),
+        "T_cam_lidar": drive.rig.T_cam_lidar.tolist(),
+        "T_cam0_lidar": drive.rig.Tr.tolist(),
+        "camera": {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "width": cam.width, "height": cam.height},
+        "world_frame": "road frame: z up, road surface at z = 0; poses/00.txt holds T_world_cam0 in this frame",
+        "timestamps": drive.timestamps.tolist(),
+        "T_world_lidar": drive.T_world_lidar.tolist(),
+        "exposure_gain_bias": drive.exposures.tolist(),
+        "exposure_model": "image/255 = clip(gain * radiance + bias + noise), radiance in [0, 1]",
+        "moving_cars_s0_d_speed": [list(s) for s in moving_car_specs(config)],
+        "points_per_scan": n_points,
+    }
+    (out_dir / "ground_truth.json").write_text(json.dumps(truth, indent=1))
+    log.info("synthetic sequence %s: %d frames in %.1f s -> %s", config.hash(), config.n_frames,
+             time.perf_counter() - t_start, out_dir)
+    return out_dir
+
+
+def read_ground_truth(root: str | Path) -> dict:
+    """``ground_truth.json`` of a synthetic dataset, with ``T_cam_lidar`` (4, 4) and ``T_world_lidar`` (N, 4, 4) as arrays."""
+    path = Path(root) / "ground_truth.json"
+    if not path.is_file():
+        raise InputError(path, "ground truth file not found (not a complete synthetic dataset)")
+    try:
+        data = json.loads(path.read_text())
+        data["T_cam_lidar"] = np.asarray(data["T_cam_lidar"], float).reshape(4, 4)
+        data["T_world_lidar"] = np.asarray(data["T_world_lidar"], float).reshape(-1, 4, 4)
+    except (ValueError, KeyError) as exc:
+        raise InputError(path, f"malformed ground truth ({exc})") from None
+    return data
+
+
+# --------------------------------------------------------------------------------------- cache
+def synthetic_cache_root() -> Path:
+    """Folder holding cached synthetic datasets: ``$LSQ_CALIB_CACHE/synthetic`` or ``~/.cache/lsq_calib/synthetic``."""
+    base = os.environ.get(CACHE_ENV, "").strip()
+    root = Path(base).expanduser() if base else Path.home() / ".cache" / "lsq_calib"
+    return root / "synthetic"
+
+
+def default_synthetic_dataset(cache_dir: Path | None = None, config: SyntheticConfig = SyntheticConfig()) -> Path:
+    """Path of the dataset of ``config`` under ``cache_dir`` (default :func:`synthetic_cache_root`), building it once.
+
+    The dataset lives in ``<cache_dir>/<config.hash()>``. It is rendered into a temporary sibling
+    folder and renamed into place, so a half-written dataset is never picked up, and concurrent
+    builders do not clash (the first rename wins, the others discard their copy).
+    """
+    root = Path(cache_dir) if cache_dir is not None else synthetic_cache_root()
+    final = root / config.hash()
+    if (final / "ground_truth.json").is_file():
+        return final
+    root.mkdir(parents=True, exist_ok=True)
+    if final.exists():  # left over without ground truth: incomplete, move it out of the way
+        shutil.rmtree(final, ignore_errors=True)
+    tmp = root / f".tmp-{config.hash()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    try:
+        generate_synthetic(config, tmp)
+        try:
+            os.rename(tmp, final)
+        except OSError:
+            if not (final / "ground_truth.json").is_file():
+                raise
+            log.info("another process built %s first; using it", final)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return final
+
+
+def load_synthetic(
+    config: SyntheticConfig = SyntheticConfig(),
+    cache_dir: Path | None = None,
+    frames: slice | str | None = None,
+) -> Sequence:
+    """The synthetic sequence of ``config`` as a :class:`Sequence` (built or reused from the cache).
+
+    Read back through the KITTI odometry reader, so ``T_cam_lidar_gt`` and the poses come from
+    ``calib.txt`` and ``poses/00.txt`` like for real data.
+    """
+    from .kitti import load_kitti_odometry
+
+    root = default_synthetic_dataset(cache_dir, config)
+    seq = load_kitti_odometry(root, SEQUENCE, camera="cam2", frames=frames)
+    return replace(seq, name=f"synthetic/{config.hash()}",
+                   pose_source=f"synthetic ground truth ({seq.pose_source})")
