@@ -42,41 +42,13 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from lsq_calib.camera import Camera  # noqa: E402
-from lsq_calib.datasets.base import Sequence  # noqa: E402
-from lsq_calib.datasets.io import read_image, read_key_value_file, read_velodyne_bin, require_matrix  # noqa: E402
+from lsq_calib.datasets.kitti import load_kitti_odometry  # noqa: E402
 from lsq_calib.errors import LsqCalibError  # noqa: E402
 from lsq_calib.geometry import se3_inverse, transform_points  # noqa: E402
 from lsq_calib.mapping import accumulate_scans  # noqa: E402
 from lsq_calib.odometry import OdometryConfig, OdometryResult, cached_lidar_poses, estimate_lidar_poses  # noqa: E402
 
 DEFAULT_SAMPLE = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti_raw_2011_09_26_0060"
-
-
-def load_kitti_sequence(root: Path, frames: int | None) -> Sequence:
-    """KITTI odometry layout ``root/sequences/00`` -> Sequence with camera 2 and its GT extrinsic."""
-    seq_dir = root / "sequences" / "00"
-    calib_path = seq_dir / "calib.txt"
-    calib = read_key_value_file(calib_path)
-    P2 = require_matrix(calib, "P2", (3, 4), calib_path)
-    Tr = np.vstack([require_matrix(calib, "Tr", (3, 4), calib_path), [0.0, 0.0, 0.0, 1.0]])
-    K2 = P2[:, :3]
-    T_cam2_cam0 = np.eye(4)
-    T_cam2_cam0[:3, 3] = np.linalg.solve(K2, P2[:, 3])
-    T_cam2_velo = T_cam2_cam0 @ Tr
-    scan_paths = tuple(sorted((seq_dir / "velodyne").glob("*.bin")))[:frames]
-    image_paths = tuple(seq_dir / "image_2" / (p.stem + ".png") for p in scan_paths)
-    if not scan_paths:
-        raise SystemExit(f"{seq_dir / 'velodyne'}: no .bin scans")
-    height, width = read_image(image_paths[0]).shape[:2]
-    return Sequence(
-        name=f"kitti/{root.name}",
-        camera=Camera.from_kitti_P(P2, width, height),
-        image_paths=image_paths,
-        scan_paths=scan_paths,
-        timestamps=np.arange(len(scan_paths)) * 0.1,
-        T_cam_lidar_gt=T_cam2_velo,
-        scan_reader=read_velodyne_bin,
-    )
 
 
 def static_points(
@@ -227,7 +199,9 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
 
     try:
-        seq = load_kitti_sequence(args.sample, args.frames)
+        seq = load_kitti_odometry(args.sample, 0, camera="cam2", frames=slice(0, args.frames))
+        if seq.has_poses:
+            logging.info("%s has poses (%s); ignoring them: this script checks the odometry", seq.name, seq.pose_source)
         config = OdometryConfig()
         args.out.mkdir(parents=True, exist_ok=True)
         tic = time.perf_counter()
