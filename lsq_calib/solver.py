@@ -877,6 +877,9 @@ def solve(
     Returns
     -------
     SolveResult
+        Final values (fixed blocks untouched), outcome, cost history, per-iteration records,
+        the normal equations at the final point, and the final residuals, weights and IRLS
+        weights with each term's rows under ``term.name`` (``term<i>`` when unnamed).
 
     Raises
     ------

@@ -9,7 +9,7 @@ import scipy.sparse as sp
 from scipy.optimize import least_squares
 
 from lsq_calib.errors import ConfigError, DivergedError
-from lsq_calib.geometry import is_rigid, se3_exp, se3_from_rt, so3_exp, transform_points
+from lsq_calib.geometry import is_rigid, se3_exp, se3_from_rt, transform_points
 from lsq_calib.solver import (
     SE3,
     STATUS_MESSAGES,
@@ -131,9 +131,10 @@ class ArrowBlock:
 
     def evaluate(self, values: Mapping[str, np.ndarray], want_jacobians: bool, active: set[str]):
         c = values["c"]
-        p_t, J_p = transform_points(values["T"], self.p, with_jacobian=want_jacobians and "T" in active) if (
-            want_jacobians and "T" in active
-        ) else (transform_points(values["T"], self.p), None)
+        if want_jacobians and "T" in active:
+            p_t, J_p = transform_points(values["T"], self.p, with_jacobian=True)
+        else:
+            p_t = transform_points(values["T"], self.p)
         r = np.einsum("ij,ij->i", c[self.cols], self.a) + np.einsum("ij,ij->i", self.n, p_t) - self.y
         jac = {}
         if want_jacobians:
@@ -413,11 +414,11 @@ def test_diverged_on_nan_jacobian_and_trial_point() -> None:
     with pytest.raises(DivergedError, match="non-finite Jacobian"):
         solve([Term(block)], {"x": np.zeros(1)}, ["x"])
     # Residual defined only for x < 0.5; the first step jumps to x = 1.
-    sqrt_block = FunctionBlock(
-        ("x",),
-        lambda v: np.array([v["x"][0] - 1.0, np.sqrt(0.5 - v["x"][0]) * 1e-3]),
-        lambda v, a: {"x": np.array([[1.0], [-0.5e-3 / np.sqrt(0.5 - v["x"][0])]])},
-    )
+    def fun(v: Mapping[str, np.ndarray]) -> np.ndarray:
+        with np.errstate(invalid="ignore"):
+            return np.array([v["x"][0] - 1.0, np.sqrt(0.5 - v["x"][0]) * 1e-3])
+
+    sqrt_block = FunctionBlock(("x",), fun, lambda v, a: {"x": np.array([[1.0], [-0.5e-3 / np.sqrt(0.5 - v["x"][0])]])})
     with pytest.raises(DivergedError, match="trial point"):
         solve([Term(sqrt_block)], {"x": np.zeros(1)}, ["x"], SolverOptions(initial_lambda=1e-12, lambda_min=1e-12))
 
