@@ -66,10 +66,26 @@ def _frame_geometry(seq, gt: dict, drive, i: int, T_cam_lidar: np.ndarray):
 
 
 # ------------------------------------------------------------------------------ (a) texture
+def _steps() -> list[np.ndarray]:
+    """Small extrinsic perturbations: +-2 cm along and +-0.1 deg about each axis, ``[rho, phi]``."""
+    out = []
+    for k in range(6):
+        for sign in (1.0, -1.0):
+            xi = np.zeros(6)
+            xi[k] = sign * (0.02 if k < 3 else np.radians(0.1))
+            out.append(xi)
+    return out
+
+
 def test_lidar_texture_matches_image(small) -> None:
+    """The image at each LiDAR point's projection shows that point's shaded texture.
+
+    Compared only where the camera ray towards the point hits within 3 cm of it (no occlusion);
+    the true extrinsic must fit better than any 2 cm / 0.1 deg perturbation of it.
+    """
     root, seq, gt, drive = small
-    med_true, med_off, n_used = [], [], 0
-    T_off = se3_exp(np.array([0.0, 0.0, 0.0, 0.0, np.radians(0.5), 0.0])) @ gt["T_cam_lidar"]
+    medians, n_used = [], 0
+    err_true, err_steps = 0.0, np.zeros(len(_steps()))
     for i in range(len(seq)):
         scan, p_world, mask, uv, _, range_cam, hits_cam = _frame_geometry(seq, gt, drive, i, gt["T_cam_lidar"])
         o_world = gt["T_world_lidar"][i][:3, 3]
@@ -84,19 +100,21 @@ def test_lidar_texture_matches_image(small) -> None:
         seen = np.abs(hits_cam.distance - range_cam) < 0.03  # the camera sees this very point
         image = seq.image(i).astype(float)
         diff = np.abs(_bilinear(image, uv) - expected).mean(axis=1)[seen]
-        med_true.append(np.median(diff))
+        medians.append(np.median(diff))
         n_used += int(seen.sum())
-        # the same points through a 0.5 deg wrong extrinsic land on other texture
+        err_true += diff.sum()
         idx = np.flatnonzero(mask)[seen]
-        uv_off, z_off = seq.camera.project(transform_points(T_off, scan[idx, :3].astype(float)))
-        ok = (z_off > 0.1) & seq.camera.in_image(uv_off)
-        diff_off = np.abs(_bilinear(image, uv_off[ok]) - expected[seen][ok]).mean(axis=1)
-        med_off.append(np.median(diff_off))
+        for k, xi in enumerate(_steps()):
+            uv_k, z_k = seq.camera.project(transform_points(se3_exp(xi) @ gt["T_cam_lidar"], scan[idx, :3].astype(float)))
+            uv_k = np.where(((z_k > 0.1) & seq.camera.in_image(uv_k))[:, None], uv_k, uv[seen])
+            err_steps[k] += np.abs(_bilinear(image, uv_k) - expected[seen]).mean(axis=1).sum()
+    err_true, err_steps = err_true / n_used, err_steps / n_used
     print(f"\n(a) LiDAR texture vs image over {n_used} points: median |diff| per frame (grey levels) "
-          f"{', '.join(f'{m:.2f}' for m in med_true)}; with a 0.5 deg error {', '.join(f'{m:.2f}' for m in med_off)}")
+          f"{', '.join(f'{m:.2f}' for m in medians)}; mean {err_true:.2f}, "
+          f"after a 2 cm / 0.1 deg step {err_steps.min():.2f} to {err_steps.max():.2f}")
     assert n_used > 20000
-    assert max(med_true) < 3.0
-    assert np.median(med_off) > 1.5 * np.median(med_true)
+    assert max(medians) < 3.0
+    assert np.all(err_steps > err_true)
 
 
 # ------------------------------------------------------------------------------ (b) depth order
@@ -238,6 +256,16 @@ def test_moving_cars_move_and_both_sensors_see_them_at_frame_time(small) -> None
     car_vis = on_car[mask]
     assert car_vis.sum() > 50
     assert np.mean(np.abs(hits_cam.distance[car_vis] - range_cam[car_vis]) < 0.03) > 0.9
+    # ... and the image shows the car's texture there (an image rendered at another time would not)
+    o_world = gt["T_world_lidar"][i1][:3, 3]
+    ray = p_world[mask][car_vis] - o_world
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    expected = 255.0 * drive.world.radiance(drive.world.cast(o_world, ray, drive.timestamps[i1]), ray)
+    _, uv_all, _ = seq.camera.visible(transform_points(gt["T_cam_lidar"], seq.scan(i1)[:, :3].astype(float)))
+    diff = np.abs(_bilinear(seq.image(i1).astype(float), uv_all[car_vis]) - expected).mean(axis=1)
+    print(f"    image vs car texture at {car_vis.sum()} car points in view: median |diff| {np.median(diff):.2f}, "
+          f"mean {diff.mean():.2f} grey levels")
+    assert np.median(diff) < 3.0 and diff.mean() < 6.0
 
 
 # ------------------------------------------------------------------------------ hard cases
