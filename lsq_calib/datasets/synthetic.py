@@ -142,17 +142,20 @@ class SyntheticConfig:
         need(self.n_frames >= 1, f"n_frames must be >= 1, got {self.n_frames}")
         need(self.frame_rate_hz > 0, f"frame_rate_hz must be > 0, got {self.frame_rate_hz}")
         need(self.speed_mps >= 0, f"speed_mps must be >= 0, got {self.speed_mps}")
-        need(self.trajectory in ("mixed", "straight"), f"trajectory must be 'mixed' or 'straight', got '{self.trajectory}'")
+        need(self.trajectory in ("mixed", "straight"),
+             f"trajectory must be 'mixed' or 'straight', got '{self.trajectory}'")
         need(self.curve_radius_m >= 10.0, f"curve_radius_m must be >= 10 m, got {self.curve_radius_m}")
         need(self.scene in ("street", "open_road"), f"scene must be 'street' or 'open_road', got '{self.scene}'")
         need(0.05 <= self.image_scale <= 2.0, f"image_scale must be in [0.05, 2], got {self.image_scale}")
         need(1 <= self.supersample <= 4, f"supersample must be 1..4, got {self.supersample}")
         need(self.lidar_beams in (16, 32, 64), f"lidar_beams must be 16, 32 or 64, got {self.lidar_beams}")
-        need(0.05 <= self.lidar_azimuth_step_deg <= 5.0, f"lidar_azimuth_step_deg must be in [0.05, 5], got {self.lidar_azimuth_step_deg}")
+        need(0.05 <= self.lidar_azimuth_step_deg <= 5.0,
+             f"lidar_azimuth_step_deg must be in [0.05, 5], got {self.lidar_azimuth_step_deg}")
         need(0 < self.lidar_min_range_m < self.lidar_max_range_m, "need 0 < lidar_min_range_m < lidar_max_range_m")
         need(0.3 <= self.lidar_height_m <= 5.0, f"lidar_height_m must be in [0.3, 5], got {self.lidar_height_m}")
         need(0.0 <= self.lidar_dropout < 1.0, f"lidar_dropout must be in [0, 1), got {self.lidar_dropout}")
-        for name in ("exposure_gain_sigma", "exposure_bias_sigma", "pixel_noise_sigma", "lidar_range_noise_m", "body_motion_deg"):
+        for name in ("exposure_gain_sigma", "exposure_bias_sigma", "pixel_noise_sigma", "lidar_range_noise_m",
+                     "body_motion_deg"):
             need(getattr(self, name) >= 0, f"{name} must be >= 0")
         need(self.n_moving_cars >= 0, "n_moving_cars must be >= 0")
         need(self.moving_car_speed_mps >= 0, "moving_car_speed_mps must be >= 0")
@@ -424,7 +427,6 @@ def build_drive(config: SyntheticConfig = SyntheticConfig()) -> SyntheticDrive:
         s_min=-45.0,
         s_max=distance + config.lidar_max_range_m + 15.0,
         kind=config.scene,
-        ego_lane_d=EGO_LANE_D,
         ego_s_range=(0.0, distance),
         moving_cars=moving_car_specs(config),
     )
@@ -495,7 +497,11 @@ def generate_synthetic(config: SyntheticConfig, out_dir: str | Path) -> Path:
 
 
 def read_ground_truth(root: str | Path) -> dict:
-    """``ground_truth.json`` of a synthetic dataset, with ``T_cam_lidar`` (4, 4) and ``T_world_lidar`` (N, 4, 4) as arrays."""
+    """``ground_truth.json`` of a synthetic dataset as a dict.
+
+    ``T_cam_lidar`` (4, 4) and ``T_world_lidar`` (N, 4, 4, road frame) come as arrays; the rest as
+    JSON gives it (``config``, ``timestamps``, ``exposure_gain_bias``, ...).
+    """
     path = Path(root) / "ground_truth.json"
     if not path.is_file():
         raise InputError(path, "ground truth file not found (not a complete synthetic dataset)")
@@ -553,7 +559,8 @@ def load_synthetic(
     """The synthetic sequence of ``config`` as a :class:`Sequence` (built or reused from the cache).
 
     Read back through the KITTI odometry reader, so ``T_cam_lidar_gt`` and the poses come from
-    ``calib.txt`` and ``poses/00.txt`` like for real data.
+    ``calib.txt`` and ``poses/00.txt`` like for real data. That reader re-anchors the poses (the
+    first loaded frame is the world origin); :func:`read_ground_truth` gives them in the road frame.
     """
     from .kitti import load_kitti_odometry
 

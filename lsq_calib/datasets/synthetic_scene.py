@@ -153,7 +153,8 @@ class NoiseField:
 
         Runs the compiled kernel when numba is available, else :meth:`value_reference`.
         """
-        q = np.ascontiguousarray(np.asarray(p, dtype=np.float32) + self.octave_offsets[octave % len(self.octave_offsets)])
+        offset = self.octave_offsets[octave % len(self.octave_offsets)]
+        q = np.ascontiguousarray(np.asarray(p, dtype=np.float32) + offset)
         if _value_noise_kernel is not None:
             return _value_noise_kernel(q, self.table, _TABLE_SIZE)
         return self._value_numpy(q)
@@ -761,7 +762,9 @@ class _SceneAssembler:
         return len(self.objects) - 1
 
     # ---------------------------------------------------------------- swept road surfaces
-    def sweep(self, s_min: float, s_max: float, profile: list[tuple[float, float]], obj: int, step: float = 0.5) -> None:
+    def sweep(
+        self, s_min: float, s_max: float, profile: list[tuple[float, float]], obj: int, step: float = 0.5
+    ) -> None:
         """Sweep a cross-section polyline ``[(d, z), ...]`` along the road from ``s_min`` to ``s_max``."""
         s = np.linspace(s_min, s_max, max(2, int(np.ceil((s_max - s_min) / step)) + 1))
         prof = np.asarray(profile, float)
@@ -787,8 +790,6 @@ class _SceneAssembler:
             r = ROAD_HALF_WIDTH
             kerb_prof = [(side * r, 0.0), (side * r, h), (side * w, h)]
             pave_prof = [(side * w, h), (side * e, h), (side * e, GROUND_Z)]
-            if side < 0:  # keep a consistent strip orientation (winding is irrelevant for shading)
-                kerb_prof, pave_prof = kerb_prof[::-1], pave_prof[::-1]
             self.sweep(s_min, s_max, kerb_prof, kerb)
             self.sweep(s_min, s_max, pave_prof, pave)
 
@@ -970,7 +971,6 @@ def build_world(
     s_min: float,
     s_max: float,
     kind: str = "street",
-    ego_lane_d: float = -LANE_WIDTH / 2,
     ego_s_range: tuple[float, float] = (0.0, 0.0),
     moving_cars: tuple[tuple[float, float, float], ...] = (),
 ) -> World:
@@ -981,7 +981,6 @@ def build_world(
     seed : all placement, colours and texture noise derive from it.
     kind : ``"street"`` (kerbs, pavements, facades, poles, signs, trees, parked cars, crates) or
         ``"open_road"`` (flat road in open grass, a few sparse poles: few vertical structures).
-    ego_lane_d : lateral offset of the ego lane (kept free of parked objects).
     ego_s_range : arc-length span the ego drives (the zebra crossing goes just beyond it).
     moving_cars : ``(s0, d, speed)`` per moving car.
     """
