@@ -1,0 +1,38 @@
+"""Residual blocks of the calibration (see :mod:`lsq_calib.residuals.base` for the conventions)."""
+from .base import (
+    ALPHA_THRESHOLD,
+    APPEARANCE_BLOCKS,
+    EXTRINSIC,
+    GEOMETRY_BLOCKS,
+    PROXY_BLOCKS,
+    VSM_BETA,
+    VSM_TAU,
+    FrameSamples,
+    proxy_from_values,
+    proxy_values,
+    split_param_jacobian,
+    virtual_pose,
+)
+from .dense_depth import DenseDepthResidual
+from .photometric import PhotometricResidual
+from .reprojection import ReprojectionResidual
+from .sparse_depth import SparseDepthResidual
+
+__all__ = [
+    "ALPHA_THRESHOLD",
+    "APPEARANCE_BLOCKS",
+    "EXTRINSIC",
+    "GEOMETRY_BLOCKS",
+    "PROXY_BLOCKS",
+    "VSM_BETA",
+    "VSM_TAU",
+    "DenseDepthResidual",
+    "FrameSamples",
+    "PhotometricResidual",
+    "ReprojectionResidual",
+    "SparseDepthResidual",
+    "proxy_from_values",
+    "proxy_values",
+    "split_param_jacobian",
+    "virtual_pose",
+]
