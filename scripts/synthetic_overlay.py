@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import tempfile
 import time
@@ -49,11 +50,13 @@ def main(argv: list[str] | None = None) -> int:
         config = replace(config, image_scale=args.scale)
     cache_dir = Path(tempfile.mkdtemp(prefix="lsq_calib_synthetic_")) if args.fresh else args.cache_dir
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     root = default_synthetic_dataset(cache_dir, config)
-    seconds = time.perf_counter() - t0
-    print(f"dataset {root} ready in {seconds:.1f} s ({config.n_frames} frames, scale {config.image_scale}, "
-          f"{config.lidar_beams} beams, azimuth step {config.lidar_azimuth_step_deg} deg)")
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"dataset {root} ready in {seconds:.1f} s wall, {cpu:.1f} s CPU, load average {load:.1f} on "
+          f"{os.cpu_count()} cores ({config.n_frames} frames, scale {config.image_scale}, {config.lidar_beams} beams, "
+          f"azimuth step {config.lidar_azimuth_step_deg} deg)")
 
     seq = load_synthetic(config, cache_dir=cache_dir)
     i = args.frame

@@ -51,7 +51,7 @@ from .synthetic_scene import LANE_WIDTH, RoadPath, World, build_world
 
 log = logging.getLogger(__name__)
 
-GENERATOR_VERSION = "1"
+GENERATOR_VERSION = "2"
 CACHE_ENV = "LSQ_CALIB_CACHE"
 SEQUENCE = "00"
 

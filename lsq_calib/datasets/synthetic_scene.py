@@ -23,6 +23,7 @@ camera); rays that miss everything get a sky colour that depends on the ray elev
 """
 from __future__ import annotations
 
+import functools
 import logging
 from dataclasses import dataclass, field
 from enum import IntEnum
@@ -486,8 +487,9 @@ def _cylinder_mesh(radius: float, height: float, segments: int = 12) -> tuple[np
     return V, np.vstack([side, caps]).astype(np.int64)
 
 
+@functools.lru_cache(maxsize=4)
 def _icosphere(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
-    """Unit icosphere: vertices (M, 3) on the sphere, triangles (K, 3)."""
+    """Unit icosphere: vertices (M, 3) on the sphere, triangles (K, 3) (cached: do not modify)."""
     t = (1.0 + 5**0.5) / 2.0
     V = [[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t], [0, -1, -t], [0, 1, -t],
          [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]]
@@ -632,7 +634,7 @@ class World:
         key = round(float(time_s), 9) if self.moving else 0.0
         if key not in self._scene_cache:
             if len(self._scene_cache) > 4:
-                self._scene_cache.clear()
+                self._scene_cache = {k: v for k, v in self._scene_cache.items() if k == "objects"}
             V, F, tc, objs = self.mesh_at(time_s)
             scene = o3d.t.geometry.RaycastingScene()
             scene.add_triangles(o3d.core.Tensor(V.astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
@@ -665,15 +667,23 @@ class World:
         return Hits(hit, distance, point, normal, obj, tex)
 
     # ------------------------------------------------------------------ appearance
+    def _object_table(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Per-object material (K,), colour (K, 3), parameters (K, 4), noise offset (K, 3) as arrays."""
+        if "objects" not in self._scene_cache:
+            self._scene_cache["objects"] = (
+                np.array([o.material for o in self.objects], dtype=np.int64),
+                np.array([o.rgb for o in self.objects], dtype=np.float32),
+                np.array([o.params for o in self.objects], dtype=np.float32),
+                np.array([o.offset for o in self.objects], dtype=np.float32),
+            )
+        return self._scene_cache["objects"]
+
     def albedo(self, hits: Hits) -> np.ndarray:
         """RGB albedo in [0, 1] (N, 3) at the hits (zeros for misses)."""
         out = np.zeros((len(hits.hit), 3), dtype=np.float32)
         if not hits.hit.any():
             return out
-        mat_of = np.array([o.material for o in self.objects], dtype=np.int64)
-        rgb_of = np.array([o.rgb for o in self.objects], dtype=np.float32)
-        par_of = np.array([o.params for o in self.objects], dtype=np.float32)
-        off_of = np.array([o.offset for o in self.objects], dtype=np.float32)
+        mat_of, rgb_of, par_of, off_of = self._object_table()
         idx = np.flatnonzero(hits.hit)
         obj = hits.obj[idx]
         mat = mat_of[obj]
