@@ -52,12 +52,16 @@ def _bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return cv2.remap(image.astype(np.float32), maps[..., 0], maps[..., 1], cv2.INTER_LINEAR)[:, 0, :]
 
 
-def _frame_geometry(seq, gt: dict, drive, i: int, T_cam_lidar: np.ndarray):
-    """World points of scan ``i``, the visible subset and the camera rays cast towards them."""
+def _frame_geometry(seq, gt: dict, drive, i: int):
+    """World points of scan ``i``, the subset visible with the true extrinsic, camera rays cast at them.
+
+    Poses come from ``ground_truth.json`` (road frame, the world's own); the reader's re-anchored
+    poses are checked against them in :func:`test_kitti_reader_recovers_truth`.
+    """
     scan = seq.scan(i)
     T_world_lidar = gt["T_world_lidar"][i]
     p_world = transform_points(T_world_lidar, scan[:, :3].astype(float))
-    mask, uv, depth = seq.camera.visible(transform_points(T_cam_lidar, scan[:, :3].astype(float)))
+    mask, uv, depth = seq.camera.visible(transform_points(seq.T_cam_lidar_gt, scan[:, :3].astype(float)))
     c_world = (T_world_lidar @ se3_inverse(gt["T_cam_lidar"]))[:3, 3]
     to_pt = p_world[mask] - c_world
     range_cam = np.linalg.norm(to_pt, axis=1)
@@ -87,7 +91,7 @@ def test_lidar_texture_matches_image(small) -> None:
     medians, n_used = [], 0
     err_true, err_steps = 0.0, np.zeros(len(_steps()))
     for i in range(len(seq)):
-        scan, p_world, mask, uv, _, range_cam, hits_cam = _frame_geometry(seq, gt, drive, i, gt["T_cam_lidar"])
+        scan, p_world, mask, uv, _, range_cam, hits_cam = _frame_geometry(seq, gt, drive, i)
         o_world = gt["T_world_lidar"][i][:3, 3]
         ray = p_world - o_world
         rng_lidar = np.linalg.norm(ray, axis=1)
@@ -134,7 +138,7 @@ def test_no_lidar_point_behind_a_nearer_camera_surface_except_at_edges(small) ->
     d_cam /= np.linalg.norm(d_cam, axis=1, keepdims=True)
     fractions, at_edges = [], []
     for i in range(len(seq)):
-        _, _, mask, uv, _, range_cam, hits_cam = _frame_geometry(seq, gt, drive, i, gt["T_cam_lidar"])
+        _, _, mask, uv, _, range_cam, hits_cam = _frame_geometry(seq, gt, drive, i)
         blocked = hits_cam.distance < range_cam - 0.05
         fractions.append(blocked.mean())
         # camera range image at pixel centres; depth edges = > 0.3 m jump within 3x3 pixels
@@ -252,7 +256,7 @@ def test_moving_cars_move_and_both_sensors_see_them_at_frame_time(small) -> None
     assert on_car.sum() > 100
     assert moved > 0.15 and static_moved < 0.001
     # the camera sees the car points at the same place (same time): no stale car in the image
-    _, p_world, mask, _, _, range_cam, hits_cam = _frame_geometry(seq, gt, drive, i1, gt["T_cam_lidar"])
+    _, p_world, mask, _, _, range_cam, hits_cam = _frame_geometry(seq, gt, drive, i1)
     car_vis = on_car[mask]
     assert car_vis.sum() > 50
     assert np.mean(np.abs(hits_cam.distance[car_vis] - range_cam[car_vis]) < 0.03) > 0.9
