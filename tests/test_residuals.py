@@ -266,6 +266,9 @@ def test_sparse_depth_of_a_wall_matches_lidar_through_the_virtual_camera(rng):
     r, _ = block.evaluate(values_of(proxy), False, set())
     # unnormalised inverse depth: alpha / z0 with alpha ~ 1 - 1e-6 on a dense opaque wall
     assert np.abs(r).max() < 1e-4 / z0
+    # the dense block has the same residual (its targets come from the map instead of one scan)
+    dense_block = DenseDepthResidual(proxy, CAM, T_WORLD_LIDAR, [FrameSamples(1, px, inv_depth)])
+    np.testing.assert_array_equal(dense_block.evaluate(values_of(proxy), False, set())[0], r)
     # rendering from the true camera (with the lever arm) would be off by ~ t_z / z0^2
     true_cam = render(proxy, CAM, T_cam_world(1), px, config=RenderConfig())
     assert np.abs(true_cam.inv_depth - inv_depth).max() > 10 * np.abs(r).max()
