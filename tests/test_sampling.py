@@ -6,7 +6,7 @@ import pytest
 
 from lsq_calib.camera import Camera
 from lsq_calib.errors import ConfigError
-from lsq_calib.geometry import se3_exp, se3_from_rt, so3_exp, transform_points
+from lsq_calib.geometry import se3_from_rt, so3_exp, transform_points
 from lsq_calib.sampling import (
     dense_inverse_depth_image,
     gradient_pixel_samples,
