@@ -24,9 +24,13 @@ casadi virtual machine as fallback when compilation fails.
 """
 from __future__ import annotations
 
+import atexit
 import logging
+import shutil
+import tempfile
 from dataclasses import dataclass
 from functools import lru_cache
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -132,7 +136,12 @@ def _base_functions(jit: bool) -> tuple[ca.Function, ca.Function, bool]:
     dq_flat = ca.densify(ca.reshape(dq, N_OUT * N_DIFF, 1))  # column-major: index = row + 6 * col
     opts: dict = {}
     if jit:
-        opts = {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"], "verbose": False}}
+        # casadi writes its C file and objects to the working directory unless told otherwise;
+        # the folder goes at exit (casadi's own clean-up would race with it and warn)
+        tmp = Path(tempfile.mkdtemp(prefix="lsq_calib_casadi_"))
+        atexit.register(shutil.rmtree, tmp, ignore_errors=True)
+        opts = {"jit": True, "compiler": "shell", "jit_name": "gauss_proj", "jit_temp_suffix": True, "jit_cleanup": False,
+                "jit_options": {"flags": ["-O2"], "verbose": False, "directory": str(tmp), "cleanup": False}}
     try:
         f_fwd = ca.Function("gauss_proj", [g, c], [q, cov2d], opts)
         f_jac = ca.Function("gauss_proj_jac", [g, c], [q, cov2d, dq_flat], opts)

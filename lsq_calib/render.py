@@ -176,7 +176,7 @@ def _row_interval(y, u, v, a, b, c, r2, width):
 
 
 @nb.njit(cache=True, parallel=True)
-def _grid_lists(row_start, row_gauss, u, v, ca, cb, cc, r2, width, height):
+def _grid_lists(row_start, row_gauss, gd, width, height):
     """Per-pixel (row-major) depth-ordered Gaussian lists of the full image: (start (HW+1,), gauss)."""
     n_pix = width * height
     counts = np.zeros(n_pix + 1, dtype=np.int64)
@@ -184,7 +184,7 @@ def _grid_lists(row_start, row_gauss, u, v, ca, cb, cc, r2, width, height):
         base = y * width + 1
         for k in range(row_start[y], row_start[y + 1]):
             i = row_gauss[k]
-            x0, x1 = _row_interval(y, u[i], v[i], ca[i], cb[i], cc[i], r2[i], width)
+            x0, x1 = _row_interval(y, gd[i, 0], gd[i, 1], gd[i, 2], gd[i, 3], gd[i, 4], gd[i, 7], width)
             for x in range(x0, x1 + 1):
                 counts[base + x] += 1
     start = np.cumsum(counts)
@@ -193,7 +193,7 @@ def _grid_lists(row_start, row_gauss, u, v, ca, cb, cc, r2, width, height):
         pos = start[y * width : (y + 1) * width].copy()
         for k in range(row_start[y], row_start[y + 1]):
             i = row_gauss[k]
-            x0, x1 = _row_interval(y, u[i], v[i], ca[i], cb[i], cc[i], r2[i], width)
+            x0, x1 = _row_interval(y, gd[i, 0], gd[i, 1], gd[i, 2], gd[i, 3], gd[i, 4], gd[i, 7], width)
             for x in range(x0, x1 + 1):
                 gauss[pos[x]] = i
                 pos[x] += 1
@@ -201,7 +201,7 @@ def _grid_lists(row_start, row_gauss, u, v, ca, cb, cc, r2, width, height):
 
 
 @nb.njit(cache=True, parallel=True)
-def _sample_lists(tile_start, tile_samples, tile_gstart, tile_gauss, px, py, u, v, ca, cb, cc, r2):
+def _sample_lists(tile_start, tile_samples, tile_gstart, tile_gauss, px, py, gd):
     """Per-sample depth-ordered Gaussian lists for scattered samples binned in tiles."""
     n_s = px.size
     n_tiles = tile_start.size - 1
@@ -211,9 +211,9 @@ def _sample_lists(tile_start, tile_samples, tile_gstart, tile_gauss, px, py, u, 
             i = tile_gauss[k]
             for m in range(tile_start[t], tile_start[t + 1]):
                 s = tile_samples[m]
-                dx = px[s] - u[i]
-                dy = py[s] - v[i]
-                if ca[i] * dx * dx + 2.0 * cb[i] * dx * dy + cc[i] * dy * dy <= r2[i]:
+                dx = px[s] - gd[i, 0]
+                dy = py[s] - gd[i, 1]
+                if gd[i, 2] * dx * dx + 2.0 * gd[i, 3] * dx * dy + gd[i, 4] * dy * dy <= gd[i, 7]:
                     counts[s + 1] += 1
     start = np.cumsum(counts)
     gauss = np.empty(start[n_s], dtype=np.int32)
@@ -223,34 +223,39 @@ def _sample_lists(tile_start, tile_samples, tile_gstart, tile_gauss, px, py, u, 
             i = tile_gauss[k]
             for m in range(tile_start[t], tile_start[t + 1]):
                 s = tile_samples[m]
-                dx = px[s] - u[i]
-                dy = py[s] - v[i]
-                if ca[i] * dx * dx + 2.0 * cb[i] * dx * dy + cc[i] * dy * dy <= r2[i]:
+                dx = px[s] - gd[i, 0]
+                dy = py[s] - gd[i, 1]
+                if gd[i, 2] * dx * dx + 2.0 * gd[i, 3] * dx * dy + gd[i, 4] * dy * dy <= gd[i, 7]:
                     gauss[pos[s]] = i
                     pos[s] += 1
     return start, gauss
 
 
 @nb.njit(cache=True, parallel=True)
-def _composite(start, gauss, px, py, u, v, ca, cb, cc, opac, depth, feat, alpha_max, t_min):
-    """Front-to-back compositing. Returns colour (P, C), depth, inv depth, alpha, used pairs (P,),
-    and the per-pair clamped alpha (negative when clamped)."""
+def _composite(start, gauss, px, py, gd, feat, alpha_max, t_min):
+    """Front-to-back compositing.
+
+    Returns ``out`` (P, C + 4): raw colour (C), depth, inverse depth, alpha, pairs used; and the
+    per-pair alpha after the clamp (negative where clamped; only the used pairs are written).
+    """
     n_s = px.size
     n_c = feat.shape[1]
-    col = np.zeros((n_s, n_c))
-    dep = np.zeros(n_s)
-    idep = np.zeros(n_s)
-    acc = np.zeros(n_s)
-    n_used = np.zeros(n_s, dtype=np.int64)
-    pair_a = np.zeros(gauss.size)
+    out = np.empty((n_s, n_c + 4))
+    pair_a = np.empty(gauss.size)
     for p in nb.prange(n_s):
         T = 1.0
         k_end = start[p]
+        dsum = 0.0
+        idsum = 0.0
+        for c in range(n_c):
+            out[p, c] = 0.0
+        x = px[p]
+        y = py[p]
         for k in range(start[p], start[p + 1]):
             i = gauss[k]
-            dx = px[p] - u[i]
-            dy = py[p] - v[i]
-            a = opac[i] * math.exp(-0.5 * (ca[i] * dx * dx + 2.0 * cb[i] * dx * dy + cc[i] * dy * dy))
+            dx = x - gd[i, 0]
+            dy = y - gd[i, 1]
+            a = gd[i, 5] * math.exp(-0.5 * (gd[i, 2] * dx * dx + 2.0 * gd[i, 3] * dx * dy + gd[i, 4] * dy * dy))
             if a > alpha_max:
                 a = alpha_max
                 pair_a[k] = -a
@@ -258,135 +263,154 @@ def _composite(start, gauss, px, py, u, v, ca, cb, cc, opac, depth, feat, alpha_
                 pair_a[k] = a
             w = T * a
             for c in range(n_c):
-                col[p, c] += w * feat[i, c]
-            dep[p] += w * depth[i]
-            idep[p] += w / depth[i]
+                out[p, c] += w * feat[i, c]
+            dsum += w * gd[i, 6]
+            idsum += w / gd[i, 6]
             T *= 1.0 - a
             k_end = k + 1
             if T < t_min:
                 break
-        acc[p] = 1.0 - T
-        n_used[p] = k_end - start[p]
-    return col, dep, idep, acc, n_used, pair_a
+        out[p, n_c] = dsum
+        out[p, n_c + 1] = idsum
+        out[p, n_c + 2] = 1.0 - T
+        out[p, n_c + 3] = k_end - start[p]
+    return out, pair_a
+
+
+@nb.njit(cache=True, inline="always")
+def _write_row(data, indices, q, ga, gz, da, jq, i, g, geo_mask, off_geo, off_opac, da_dl):
+    """Entries of one Jacobian row for one pair: geometry blocks, then opacity; returns the next slot."""
+    for blk in range(3):
+        if geo_mask[blk]:
+            for j in range(3):
+                data[q] = ga * da[3 * blk + j] + gz * jq[i, 2, 3 * blk + j]
+                indices[q] = off_geo[blk] + 3 * g + j
+                q += 1
+    if off_opac >= 0:
+        data[q] = ga * da_dl
+        indices[q] = off_opac + g
+        q += 1
+    return q
+
+
+@nb.njit(cache=True, inline="always")
+def _add_pose(pose, row, ga, gz, da, jq, i):
+    for j in range(6):
+        pose[row, j] += ga * da[9 + j] + gz * jq[i, 2, 9 + j]
 
 
 @nb.njit(cache=True, parallel=True)
 def _backward(
-    start, gauss, n_used, pair_a, px, py, u, v, ca, cb, cc, opac, depth, feat, jq, gid,
+    start, gauss, n_used, pair_a, px, py, gd, feat, jq, gid,
     col_raw, dep_out, idep_out, acc_out, gain,
-    want, geo_mask, off_geo, off_opac, off_col, off_exp, frame,
-    indptr, data, indices, pose,
+    want, want_pose, geo_mask, off_geo, off_opac, off_col, off_exp, frame,
+    ip_c, d_c, i_c, pose_c, ip_d, d_d, i_d, pose_d, ip_id, d_id, i_id, pose_id, ip_a, d_a, i_a, pose_a,
 ):
-    """Sparse Jacobian rows of every requested output (index o: 0 colour, 1 depth, 2 inv depth,
-    3 alpha) and their dense pose Jacobians.
+    """Sparse Jacobian rows and dense pose Jacobians of the requested outputs.
 
-    ``want[o]``: output o requested. ``geo_mask``: (3,) means/log_scales/rotations requested.
-    ``off_*``: column offsets of the blocks in the flat vector (-1: block not requested).
-    ``indptr[o]``, ``data[o]``, ``indices[o]``: preallocated CSR of output o; ``pose[o]`` (rows, 6)
-    or a (0, 6) array when the pose is not requested.
+    ``want`` (4,) bool: colour, depth, inverse depth, alpha requested; ``geo_mask`` (3,): means,
+    log_scales, rotations requested; ``off_*``: column offsets of the blocks in the flat vector
+    (-1: not requested). ``ip_*, d_*, i_*``: preallocated CSR (indptr, data, indices) per output
+    (colour rows ``p * C + c``); ``pose_*``: (rows, 6) dense pose Jacobians.
     """
     n_s = px.size
     n_c = feat.shape[1]
-    want_pose = pose[0].shape[0] > 0 or pose[1].shape[0] > 0 or pose[2].shape[0] > 0 or pose[3].shape[0] > 0
     need_jq = geo_mask[0] or geo_mask[1] or geo_mask[2] or want_pose
-    for p in nb.prange(n_s):
-        T = 1.0
+    n_chunks = min(n_s, 256)
+    for chunk in nb.prange(n_chunks):  # chunks, so that the scratch arrays are allocated once per chunk
         cum_c = np.zeros(n_c)
-        cum_d = 0.0
-        cum_id = 0.0
-        cum_a = 0.0
-        g_a = np.zeros(n_c + 3)  # dY/da for colour channels, depth, inv depth, alpha
+        g_c = np.zeros(n_c)
+        q_c = np.zeros(n_c, dtype=np.int64)
         da = np.zeros(15)
-        wpos = np.zeros(n_c + 3, dtype=np.int64)
-        for c in range(n_c):
-            wpos[c] = indptr[0][p * n_c + c]
-        wpos[n_c] = indptr[1][p]
-        wpos[n_c + 1] = indptr[2][p]
-        wpos[n_c + 2] = indptr[3][p]
-        for k in range(start[p], start[p] + n_used[p]):
-            i = gauss[k]
-            g = gid[i]
-            a = pair_a[k]
-            clamped = a < 0.0
-            if clamped:
-                a = -a
-            w = T * a
-            z = depth[i]
+        for p in range(chunk * n_s // n_chunks, (chunk + 1) * n_s // n_chunks):
+            T = 1.0
             for c in range(n_c):
-                cum_c[c] += w * feat[i, c]
-            cum_d += w * z
-            cum_id += w / z
-            cum_a += w
-            inv1m = 1.0 / (1.0 - a)
-            for c in range(n_c):
-                g_a[c] = T * feat[i, c] - (col_raw[p, c] - cum_c[c]) * inv1m
-            g_a[n_c] = T * z - (dep_out[p] - cum_d) * inv1m
-            g_a[n_c + 1] = T / z - (idep_out[p] - cum_id) * inv1m
-            g_a[n_c + 2] = T - (acc_out[p] - cum_a) * inv1m
-            # da/d(theta) through the Gaussian's pixel mean and conic
-            da_dl = 0.0
-            for j in range(15):
-                da[j] = 0.0
-            if not clamped:
-                da_dl = a * (1.0 - opac[i])
-                if need_jq:
-                    dx = px[p] - u[i]
-                    dy = py[p] - v[i]
-                    dq0 = a * (ca[i] * dx + cb[i] * dy)
-                    dq1 = a * (cb[i] * dx + cc[i] * dy)
-                    dq3 = -0.5 * a * dx * dx
-                    dq4 = -a * dx * dy
-                    dq5 = -0.5 * a * dy * dy
-                    for j in range(15):
-                        da[j] = (dq0 * jq[i, 0, j] + dq1 * jq[i, 1, j] + dq3 * jq[i, 3, j]
-                                 + dq4 * jq[i, 4, j] + dq5 * jq[i, 5, j])
-            for o in range(4):
-                if not want[o]:
-                    continue
-                n_rows_o = n_c if o == 0 else 1
-                for c in range(n_rows_o):
-                    row = p
-                    gz = 0.0
-                    if o == 0:
-                        ga = g_a[c] * gain
-                        row = p * n_c + c
-                    elif o == 1:
-                        ga = g_a[n_c]
-                        gz = w
-                    elif o == 2:
-                        ga = g_a[n_c + 1]
-                        gz = -w / (z * z)
-                    else:
-                        ga = g_a[n_c + 2]
-                    slot = c if o == 0 else n_c + o - 1
-                    q = wpos[slot]
-                    for blk in range(3):
-                        if geo_mask[blk]:
-                            for j in range(3):
-                                data[o][q] = ga * da[3 * blk + j] + gz * jq[i, 2, 3 * blk + j]
-                                indices[o][q] = off_geo[blk] + 3 * g + j
-                                q += 1
-                    if off_opac >= 0:
-                        data[o][q] = ga * da_dl
-                        indices[o][q] = off_opac + g
-                        q += 1
-                    if o == 0 and off_col >= 0:
-                        data[o][q] = w * gain
-                        indices[o][q] = off_col + n_c * g + c
-                        q += 1
-                    wpos[slot] = q
-                    if pose[o].shape[0] > 0:
-                        for j in range(6):
-                            pose[o][np.int64(row), j] += ga * da[9 + j] + gz * jq[i, 2, 9 + j]
-            T *= 1.0 - a
-        if want[0] and off_exp >= 0:
-            for c in range(n_c):
-                q = wpos[c]
-                data[0][q] = col_raw[p, c]
-                indices[0][q] = off_exp + 2 * frame
-                data[0][q + 1] = 1.0
-                indices[0][q + 1] = off_exp + 2 * frame + 1
-                wpos[c] = q + 2
+                cum_c[c] = 0.0
+            cum_d = 0.0
+            cum_id = 0.0
+            cum_a = 0.0
+            if want[0]:
+                for c in range(n_c):
+                    q_c[c] = ip_c[p * n_c + c]
+            q_d = ip_d[p] if want[1] else 0
+            q_id = ip_id[p] if want[2] else 0
+            q_a = ip_a[p] if want[3] else 0
+            for k in range(start[p], start[p] + n_used[p]):
+                i = gauss[k]
+                g = gid[i]
+                a = pair_a[k]
+                clamped = a < 0.0
+                if clamped:
+                    a = -a
+                w = T * a
+                z = gd[i, 6]
+                inv1m = 1.0 / (1.0 - a)
+                # dY/da_i = T_i f_i - (sum_{j>i} w_j f_j) / (1 - a_i)
+                for c in range(n_c):
+                    cum_c[c] += w * feat[i, c]
+                    g_c[c] = (T * feat[i, c] - (col_raw[p, c] - cum_c[c]) * inv1m) * gain
+                cum_d += w * z
+                cum_id += w / z
+                cum_a += w
+                g_d = T * z - (dep_out[p] - cum_d) * inv1m
+                g_id = T / z - (idep_out[p] - cum_id) * inv1m
+                g_al = T - (acc_out[p] - cum_a) * inv1m
+                # da_i / d theta through the pixel mean and the conic of the Gaussian
+                da_dl = 0.0
+                for j in range(15):
+                    da[j] = 0.0
+                if not clamped:
+                    da_dl = a * (1.0 - gd[i, 5])
+                    if need_jq:
+                        dx = px[p] - gd[i, 0]
+                        dy = py[p] - gd[i, 1]
+                        d0 = a * (gd[i, 2] * dx + gd[i, 3] * dy)
+                        d1 = a * (gd[i, 3] * dx + gd[i, 4] * dy)
+                        d3 = -0.5 * a * dx * dx
+                        d4 = -a * dx * dy
+                        d5 = -0.5 * a * dy * dy
+                        for j in range(15):
+                            da[j] = d0 * jq[i, 0, j] + d1 * jq[i, 1, j] + d3 * jq[i, 3, j] + d4 * jq[i, 4, j] + d5 * jq[i, 5, j]
+                if want[0]:
+                    for c in range(n_c):
+                        q = _write_row(d_c, i_c, q_c[c], g_c[c], 0.0, da, jq, i, g, geo_mask, off_geo, off_opac, da_dl)
+                        if off_col >= 0:
+                            d_c[q] = w * gain
+                            i_c[q] = off_col + n_c * g + c
+                            q += 1
+                        q_c[c] = q
+                        if want_pose:
+                            _add_pose(pose_c, p * n_c + c, g_c[c], 0.0, da, jq, i)
+                if want[1]:
+                    q_d = _write_row(d_d, i_d, q_d, g_d, w, da, jq, i, g, geo_mask, off_geo, off_opac, da_dl)
+                    if want_pose:
+                        _add_pose(pose_d, p, g_d, w, da, jq, i)
+                if want[2]:
+                    gz = -w / (z * z)
+                    q_id = _write_row(d_id, i_id, q_id, g_id, gz, da, jq, i, g, geo_mask, off_geo, off_opac, da_dl)
+                    if want_pose:
+                        _add_pose(pose_id, p, g_id, gz, da, jq, i)
+                if want[3]:
+                    q_a = _write_row(d_a, i_a, q_a, g_al, 0.0, da, jq, i, g, geo_mask, off_geo, off_opac, da_dl)
+                    if want_pose:
+                        _add_pose(pose_a, p, g_al, 0.0, da, jq, i)
+                T *= 1.0 - a
+            if want[0] and off_exp >= 0:
+                for c in range(n_c):
+                    q = q_c[c]
+                    d_c[q] = col_raw[p, c]
+                    i_c[q] = off_exp + 2 * frame
+                    d_c[q + 1] = 1.0
+                    i_c[q + 1] = off_exp + 2 * frame + 1
+
+
+@nb.njit(cache=True)
+def _touched(gauss, n_gauss):
+    """(V,) bool: Gaussian has at least one pair."""
+    out = np.zeros(n_gauss, dtype=np.bool_)
+    for k in range(gauss.size):
+        out[gauss[k]] = True
+    return out
 
 
 @nb.njit(cache=True)
@@ -415,25 +439,42 @@ class _Visible:
     cov2d: np.ndarray
     opac: np.ndarray
     r2: np.ndarray
+    gd: np.ndarray  # (V, 8) packed u, v, conic (3), opacity, depth, footprint r^2 for the kernels
+
+
+@nb.njit(cache=True, parallel=True)
+def _precull(means, log_scales, opacity_logits, R, t, fx, fy, cx, cy, width, height, near, sigma, alpha_min, pad):
+    """(G,) bool keep mask and (G,) camera depth: in front of ``near``, opacity above ``alpha_min``,
+    and the bounding sphere of ``sigma`` times the largest scale (plus ``pad`` px) touches the image."""
+    G = means.shape[0]
+    keep = np.zeros(G, dtype=np.bool_)
+    z_out = np.empty(G)
+    f = max(fx, fy)
+    logit_min = math.log(alpha_min) - math.log1p(-alpha_min) if alpha_min > 0.0 else -np.inf
+    for g in nb.prange(G):
+        X = R[0, 0] * means[g, 0] + R[0, 1] * means[g, 1] + R[0, 2] * means[g, 2] + t[0]
+        Y = R[1, 0] * means[g, 0] + R[1, 1] * means[g, 1] + R[1, 2] * means[g, 2] + t[1]
+        Z = R[2, 0] * means[g, 0] + R[2, 1] * means[g, 1] + R[2, 2] * means[g, 2] + t[2]
+        z_out[g] = Z
+        if Z <= near or opacity_logits[g] <= logit_min:
+            continue
+        smax = max(log_scales[g, 0], max(log_scales[g, 1], log_scales[g, 2]))
+        rad = sigma * math.exp(smax) * f / Z + pad
+        uu = fx * X / Z + cx
+        vv = fy * Y / Z + cy
+        keep[g] = (uu + rad > -0.5) and (uu - rad < width - 0.5) and (vv + rad > -0.5) and (vv - rad < height - 0.5)
+    return keep, z_out
 
 
 def _project_visible(proxy, camera: Camera, T_cam_world: np.ndarray, config: RenderConfig) -> _Visible:
-    R, t = T_cam_world[:3, :3], T_cam_world[:3, 3]
-    means = proxy.means
-    z = means @ R[2] + t[2]
-    front = np.flatnonzero(z > config.near)
-    p_cam = means[front] @ R.T + t
-    zf = p_cam[:, 2]
-    opac_all = _sigmoid(proxy.opacity_logits[front])
-    keep = opac_all > config.alpha_min
-    # conservative image test with the bounding sphere of footprint_sigma times the largest scale
-    rad = (config.footprint_sigma * np.exp(proxy.log_scales[front].max(axis=1)) * max(camera.fx, camera.fy) / zf
-           + 3.0 * math.sqrt(config.dilation) + 1.0)
-    uf = camera.fx * p_cam[:, 0] / zf + camera.cx
-    vf = camera.fy * p_cam[:, 1] / zf + camera.cy
-    keep &= (uf + rad > -0.5) & (uf - rad < camera.width - 0.5) & (vf + rad > -0.5) & (vf - rad < camera.height - 0.5)
-    ids = front[keep]
-    ids = ids[np.argsort(zf[keep], kind="stable")]
+    """Pre-cull in one pass (numba), sort survivors by depth, project them (casadi)."""
+    R = np.ascontiguousarray(T_cam_world[:3, :3])
+    t = np.ascontiguousarray(T_cam_world[:3, 3])
+    keep, z = _precull(proxy.means, proxy.log_scales, proxy.opacity_logits, R, t, camera.fx, camera.fy, camera.cx,
+                       camera.cy, camera.width, camera.height, config.near, config.footprint_sigma, config.alpha_min,
+                       3.0 * math.sqrt(config.dilation) + 1.0)
+    ids = np.flatnonzero(keep)
+    ids = ids[np.argsort(z[ids], kind="stable")]
     kernel = get_kernel(config.jit, config.n_threads)
     proj = kernel.project(proxy.means[ids], proxy.log_scales[ids], proxy.rotations[ids], T_cam_world, camera,
                           config.dilation, want_jacobians=False)
@@ -441,7 +482,13 @@ def _project_visible(proxy, camera: Camera, T_cam_world: np.ndarray, config: Ren
     r2 = np.full(ids.size, config.footprint_sigma**2)
     if config.alpha_min > 0:
         r2 = np.minimum(r2, 2.0 * np.log(opac / config.alpha_min))
-    return _Visible(ids, proj.uv, proj.depth, proj.conic, proj.cov2d, opac, r2)
+    gd = np.empty((ids.size, 8))
+    gd[:, 0:2] = proj.uv
+    gd[:, 2:5] = proj.conic
+    gd[:, 5] = opac
+    gd[:, 6] = proj.depth
+    gd[:, 7] = r2
+    return _Visible(ids, proj.uv, proj.depth, proj.conic, proj.cov2d, opac, r2, gd)
 
 
 def _pair_lists(vis: _Visible, camera: Camera, px: np.ndarray | None, py: np.ndarray | None, config: RenderConfig):
@@ -449,9 +496,6 @@ def _pair_lists(vis: _Visible, camera: Camera, px: np.ndarray | None, py: np.nda
     u, v = vis.uv[:, 0], vis.uv[:, 1]
     hu = np.sqrt(vis.r2 * vis.cov2d[:, 0])
     hv = np.sqrt(vis.r2 * vis.cov2d[:, 2])
-    ca, cb, cc = (np.ascontiguousarray(vis.conic[:, j]) for j in range(3))
-    u = np.ascontiguousarray(u)
-    v = np.ascontiguousarray(v)
     if px is None:
         W, H = camera.width, camera.height
         v0 = np.maximum(np.ceil(v - hv), 0).astype(np.int64)
@@ -462,7 +506,7 @@ def _pair_lists(vis: _Visible, camera: Camera, px: np.ndarray | None, py: np.nda
         v0 = np.where(ok, v0, 0)
         v1 = np.where(ok, v1, -1)
         row_start, row_gauss = _bucket_rows(v0, v1, H)
-        start, gauss = _grid_lists(row_start, row_gauss, u, v, ca, cb, cc, vis.r2, W, H)
+        start, gauss = _grid_lists(row_start, row_gauss, vis.gd, W, H)
         grid_v, grid_u = np.divmod(np.arange(W * H, dtype=np.int64), W)
         return start, gauss, grid_u.astype(float), grid_v.astype(float)
     ts = float(config.tile_size)
@@ -485,7 +529,7 @@ def _pair_lists(vis: _Visible, camera: Camera, px: np.ndarray | None, py: np.nda
     ty0 = np.clip(ty0, 0, nty - 1).astype(np.int64)
     ty1 = np.where(ok, np.clip(ty1, 0, nty - 1), -1).astype(np.int64)
     tile_gstart, tile_gauss = _bucket_tiles(tx0, tx1, ty0, ty1, ntx, nty)
-    start, gauss = _sample_lists(tile_start, order, tile_gstart, tile_gauss, px, py, u, v, ca, cb, cc, vis.r2)
+    start, gauss = _sample_lists(tile_start, order, tile_gstart, tile_gauss, px, py, vis.gd)
     return start, gauss, px, py
 
 
@@ -544,19 +588,19 @@ def render(
     px = None if pixels is None else np.ascontiguousarray(pixels[:, 0])
     py = None if pixels is None else np.ascontiguousarray(pixels[:, 1])
     start, gauss, px, py = _pair_lists(vis, camera, px, py, config)
-    u = np.ascontiguousarray(vis.uv[:, 0])
-    v = np.ascontiguousarray(vis.uv[:, 1])
-    ca, cb, cc = (np.ascontiguousarray(vis.conic[:, j]) for j in range(3))
     feat = np.ascontiguousarray(proxy.colors[vis.ids], dtype=float)
-    col_raw, dep, idep, acc, n_used, pair_a = _composite(
-        start, gauss, px, py, u, v, ca, cb, cc, vis.opac, vis.depth, feat, config.alpha_max, config.transmittance_min)
-    n_visible = int(np.unique(gauss).size) if gauss.size else 0
+    packed, pair_a = _composite(start, gauss, px, py, vis.gd, feat, config.alpha_max, config.transmittance_min)
+    col_raw = packed[:, :n_c]
+    dep, idep, acc = packed[:, n_c].copy(), packed[:, n_c + 1].copy(), packed[:, n_c + 2].copy()
+    n_used = packed[:, n_c + 3].astype(np.int64)
+    n_visible = int(_touched(gauss, vis.ids.size).sum())
     color = col_raw * gain + bias
+    col_raw = np.ascontiguousarray(col_raw)
     pose_j: dict[str, np.ndarray] = {}
     param_j: dict[str, sp.csr_matrix] = {}
     if want_jacobians and outputs:
         pose_j, param_j = _jacobians(proxy, camera, T_cam_world, config, vis, start, gauss, n_used, pair_a, px, py,
-                                     u, v, ca, cb, cc, feat, col_raw, dep, idep, acc, gain, frame_index, blocks, outputs)
+                                     feat, col_raw, dep, idep, acc, gain, frame_index, blocks, outputs)
     return RenderOutput(color, dep, idep, acc, int(gauss.size), int(n_used.sum()), n_visible, pose_j, param_j)
 
 
@@ -573,7 +617,7 @@ def _empty_output(proxy, n_s, n_c, bias, want_jacobians, blocks, outputs) -> Ren
     return RenderOutput(np.full((n_s, n_c), bias), z, z.copy(), z.copy(), 0, 0, 0, pose_j, param_j)
 
 
-def _jacobians(proxy, camera, T_cam_world, config, vis, start, gauss, n_used, pair_a, px, py, u, v, ca, cb, cc, feat,
+def _jacobians(proxy, camera, T_cam_world, config, vis, start, gauss, n_used, pair_a, px, py, feat,
                col_raw, dep, idep, acc, gain, frame_index, blocks, outputs):
     n_s, n_c = px.size, feat.shape[1]
     slices = proxy.block_slices()
@@ -584,8 +628,9 @@ def _jacobians(proxy, camera, T_cam_world, config, vis, start, gauss, n_used, pa
     off_col = slices["colors"].start if "colors" in blocks else -1
     off_exp = slices["exposure"].start if ("exposure" in blocks and frame_index is not None) else -1
     want_pose = "pose" in blocks
-    jq = np.zeros((vis.ids.size, 6, 15))
-    if geo_mask.any() or want_pose:
+    need_jq = bool(geo_mask.any() or want_pose)
+    jq = np.zeros((vis.ids.size if need_jq else 1, 6, 15))  # only read when needed
+    if need_jq:
         # casadi Jacobians only for Gaussians that were actually composited
         used_g = np.flatnonzero(_used_gaussians(start, gauss, n_used, vis.ids.size))
         if used_g.size:
@@ -598,28 +643,26 @@ def _jacobians(proxy, camera, T_cam_world, config, vis, start, gauss, n_used, pa
     want = np.array([o in outputs for o in OUTPUTS])
     indptr, data, indices, pose = [], [], [], []
     for o_idx, name in enumerate(OUTPUTS):
+        rows = n_s * n_c if name == "color" else n_s
         if want[o_idx]:
             if name == "color":
                 per_row = np.repeat(n_used * (per_pair_geo + (1 if off_col >= 0 else 0)) + (2 if off_exp >= 0 else 0), n_c)
-                rows = n_s * n_c
             else:
                 per_row = n_used * per_pair_geo
-                rows = n_s
             ip = np.zeros(rows + 1, dtype=np.int64)
             np.cumsum(per_row, out=ip[1:])
-            indptr.append(ip)
-            data.append(np.empty(ip[-1]))
-            indices.append(np.empty(ip[-1], dtype=np.int32))
-            pose.append(np.zeros((rows, 6)) if want_pose else np.zeros((0, 6)))
         else:
-            indptr.append(np.zeros(n_s * n_c + 1, dtype=np.int64))
-            data.append(np.empty(0))
-            indices.append(np.empty(0, dtype=np.int32))
-            pose.append(np.zeros((0, 6)))
-    _backward(start, gauss, n_used, pair_a, px, py, u, v, ca, cb, cc, vis.opac, vis.depth, feat, jq,
-              vis.ids.astype(np.int64), col_raw, dep, idep, acc, gain, want, geo_mask, off_geo, off_opac, off_col,
-              off_exp, -1 if frame_index is None else int(frame_index),
-              nb.typed.List(indptr), nb.typed.List(data), nb.typed.List(indices), nb.typed.List(pose))
+            ip = np.zeros(1, dtype=np.int64)
+        indptr.append(ip)
+        data.append(np.empty(ip[-1]))
+        indices.append(np.empty(ip[-1], dtype=np.int32))
+        pose.append(np.zeros((rows if (want_pose and want[o_idx]) else 0, 6)))
+    args = []
+    for o_idx in range(4):
+        args += [indptr[o_idx], data[o_idx], indices[o_idx], pose[o_idx]]
+    _backward(start, gauss, n_used, pair_a, px, py, vis.gd, feat, jq,
+              vis.ids.astype(np.int64), col_raw, dep, idep, acc, gain, want, want_pose, geo_mask, off_geo, off_opac,
+              off_col, off_exp, -1 if frame_index is None else int(frame_index), *args)
     pose_j, param_j = {}, {}
     n_params = proxy.n_params
     for o_idx, name in enumerate(OUTPUTS):

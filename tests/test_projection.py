@@ -1,0 +1,81 @@
+"""The casadi projection kernel vs an independent numpy EWA implementation and finite differences."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lsq_calib.camera import Camera
+from lsq_calib.errors import ConfigError
+from lsq_calib.geometry import se3_exp, se3_from_rt, so3_exp
+from lsq_calib.projection import N_DIFF, N_OUT, ProjectionKernel
+from reference_renderer import ewa_project
+
+CAM = Camera(700.0, 710.0, 600.0, 180.0, 1242, 375)
+
+
+def numpy_q(mean, log_scale, rotation, T, dilation=0.3, cam=CAM):
+    """(6,) [u, v, depth, conic] and (3,) cov2d from the reference EWA code."""
+    u, v, z, conic, cov = ewa_project(mean, log_scale, rotation, T, cam.fx, cam.fy, cam.cx, cam.cy, dilation)
+    return np.r_[u, v, z, conic], cov
+
+
+def scene(rng, G, T):
+    p_cam = np.column_stack([rng.uniform(-4, 4, G), rng.uniform(-2, 2, G), rng.uniform(4, 30, G)])
+    T_inv = np.linalg.inv(T)
+    means = p_cam @ T_inv[:3, :3].T + T_inv[:3, 3]
+    return means, np.log(rng.uniform(0.01, 0.5, (G, 3))), rng.normal(scale=1.5, size=(G, 3))
+
+
+@pytest.mark.parametrize("jit", [False, True])
+def test_kernel_matches_numpy(rng, jit):
+    T = se3_from_rt(so3_exp(np.array([0.4, -2.0, 0.7])), np.array([1.0, 2.0, -3.0]))
+    means, ls, rot = scene(rng, 200, T)
+    rot[0] = 0.0  # identity rotation: the Taylor branch
+    rot[1] = [1e-6, -2e-6, 0.0]
+    out = ProjectionKernel(jit=jit).project(means, ls, rot, T, CAM, dilation=0.3, want_jacobians=True)
+    assert out.jacobian.shape == (200, N_OUT, N_DIFF)
+    for g in range(200):
+        q, cov = numpy_q(means[g], ls[g], rot[g], T)
+        np.testing.assert_allclose(np.r_[out.uv[g], out.depth[g], out.conic[g]], q, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(out.cov2d[g], cov, rtol=1e-10)
+    assert np.all(np.isfinite(out.jacobian))
+
+
+def test_kernel_jacobian_matches_finite_differences(rng):
+    T = se3_from_rt(so3_exp(np.radians(170.0) * np.array([0.0, 0.6, 0.8])), np.array([0.5, -1.0, 2.0]))
+    means, ls, rot = scene(rng, 20, T)
+    rot[0] = 0.0
+    kernel = ProjectionKernel(jit=False)
+    J = kernel.project(means, ls, rot, T, CAM, want_jacobians=True).jacobian
+    eps = 1e-6
+    for g in range(20):
+        x0 = np.r_[means[g], ls[g], rot[g]]
+        num = np.zeros((N_OUT, N_DIFF))
+        for j in range(N_DIFF):
+            d = np.zeros(N_DIFF)
+            d[j] = eps
+            qs = []
+            for sgn in (1.0, -1.0):
+                x = x0 + sgn * d[:9]
+                T_pert = se3_exp(sgn * d[9:]) @ T  # left perturbation, as the kernel documents
+                qs.append(numpy_q(x[0:3], x[3:6], x[6:9], T_pert)[0])
+            num[:, j] = (qs[0] - qs[1]) / (2 * eps)
+        scale = np.maximum(1.0, np.abs(num))
+        assert np.all(np.abs(J[g] - num) < 1e-5 * scale), f"Gaussian {g}: {np.abs(J[g] - num).max()}"
+    # the pose perturbation input of the kernel really is a left perturbation
+    xi = np.array([0.01, -0.02, 0.03, 0.02, 0.01, -0.03])
+    a = kernel.project(means, ls, rot, T, CAM, xi=xi)
+    b = kernel.project(means, ls, rot, se3_exp(xi) @ T, CAM)
+    np.testing.assert_allclose(a.uv, b.uv, rtol=1e-12)
+    np.testing.assert_allclose(a.conic, b.conic, rtol=1e-9)
+
+
+def test_kernel_handles_empty_input_and_rejects_distortion():
+    k = ProjectionKernel(jit=False)
+    out = k.project(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)), np.eye(4), CAM, want_jacobians=True)
+    assert out.uv.shape == (0, 2) and out.jacobian.shape == (0, N_OUT, N_DIFF)
+    with pytest.raises(ConfigError):
+        k.project(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), np.eye(4),
+                  Camera(700, 700, 600, 180, 1242, 375, (0.1, 0.0, 0.0, 0.0, 0.0)))
+    with pytest.raises(ConfigError):
+        ProjectionKernel(n_threads=0)
