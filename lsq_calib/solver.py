@@ -81,6 +81,10 @@ STATUS_MESSAGES: Mapping[int, str] = MappingProxyType(
 """Status code -> message, in scipy's vocabulary. ``solve`` raises :class:`ConfigError` on
 improper input instead of returning -1; the code is listed so the table matches scipy's."""
 
+# factorize_spd eliminates up to _MAX_DENSE_ROWS rows with more than this fraction of nonzeros first.
+_DENSE_ROW_FRACTION = 0.05
+_MAX_DENSE_ROWS = 256
+
 # Dense Jacobians wider than this are converted to sparse on intake, so that products with
 # them never create large dense matrices.
 _DENSE_MAX_COLUMNS = 64
@@ -451,6 +455,7 @@ def factorize_spd(
     dense_max_size: int = 500,
     cg_rtol: float = 1e-10,
     cg_maxiter: int | None = None,
+    peel_dense_rows: bool = True,
 ) -> tuple[SpdSolve, str]:
     """Factorise a symmetric positive-definite matrix once and return a solver for ``A X = B``.
 
@@ -460,7 +465,11 @@ def factorize_spd(
     method : ``"auto"``: dense Cholesky when ``A`` is dense; for sparse ``A`` a diagonal solve
         if it is diagonal, batched dense inverses if the sparsity graph's connected components
         are all at most ``block_diagonal_max`` large, else dense Cholesky up to
-        ``dense_max_size`` unknowns and sparse LU above. ``"dense"``,
+        ``dense_max_size`` unknowns and sparse LU above. For ``"auto"`` and ``"splu"``, a few
+        dense rows (an "arrow", e.g. pose or exposure parameters seen by most residuals) are
+        first eliminated by a Schur complement, so that the rest keeps its structure and the
+        sparse ordering does not choke on them (kind ``"arrow+<inner kind>"``).
+    peel_dense_rows : allow that elimination. ``"dense"``,
         ``"splu"`` and ``"cg"`` force a method.
 
     Returns
@@ -515,6 +524,13 @@ def factorize_spd(
             return _block_diagonal_solver(A, labels, n_comp), "block_diagonal"
         if n <= dense_max_size:
             return dense_solver()
+    if method in ("auto", "splu") and peel_dense_rows:
+        row_nnz = np.diff(A.indptr)
+        dense_rows = np.flatnonzero(row_nnz > max(block_diagonal_max, _DENSE_ROW_FRACTION * n))
+        if 0 < dense_rows.size <= _MAX_DENSE_ROWS and dense_rows.size < n // 2:
+            return _arrow_solver(
+                A, dense_rows, method, block_diagonal_max=block_diagonal_max, dense_max_size=dense_max_size
+            )
     try:
         lu = scipy.sparse.linalg.splu(
             A.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True}
@@ -522,6 +538,36 @@ def factorize_spd(
     except RuntimeError as exc:  # SuperLU reports exact singularity this way
         raise np.linalg.LinAlgError(str(exc)) from exc
     return lu.solve, "splu"
+
+
+def _arrow_solver(
+    A: sp.csr_array, dense_rows: np.ndarray, method: str, *, block_diagonal_max: int, dense_max_size: int
+) -> tuple[SpdSolve, str]:
+    """Solve with dense rows/columns ``d`` eliminated last: ``S = A_dd - A_rd^T A_rr^-1 A_rd``."""
+    n = A.shape[0]
+    mask = np.ones(n, dtype=bool)
+    mask[dense_rows] = False
+    rest = np.flatnonzero(mask)
+    A_rr = A[rest][:, rest]
+    A_rd = A[rest][:, dense_rows].toarray()
+    A_dd = A[dense_rows][:, dense_rows].toarray()
+    solve_rr, inner = factorize_spd(
+        A_rr, method, block_diagonal_max=block_diagonal_max, dense_max_size=dense_max_size, peel_dense_rows=False
+    )
+    X = np.asarray(solve_rr(A_rd)).reshape(rest.size, dense_rows.size)
+    S = A_dd - A_rd.T @ X
+    factor = scipy.linalg.cho_factor(0.5 * (S + S.T), lower=True, check_finite=False)
+
+    def solve_fn(B: np.ndarray) -> np.ndarray:
+        B2 = B.reshape(n, -1)
+        y = np.asarray(solve_rr(B2[rest])).reshape(rest.size, -1)
+        x_d = scipy.linalg.cho_solve(factor, B2[dense_rows] - A_rd.T @ y, check_finite=False)
+        out = np.empty_like(B2, dtype=float)
+        out[dense_rows] = x_d
+        out[rest] = y - X @ x_d
+        return out.reshape(B.shape)
+
+    return solve_fn, f"arrow+{inner}"
 
 
 def _tmul(A: Jacobian, B: Jacobian) -> np.ndarray | sp.csr_array:

@@ -321,9 +321,20 @@ def test_factorize_spd_picks_structure(rng: np.random.Generator) -> None:
     A_block = sp.block_diag(blocks, format="csr")
     perm = rng.permutation(n)
     A_perm = sp.csr_array(A_block)[perm][:, perm]  # block diagonal up to a permutation
-    M = sp.random_array((n, n), density=0.02, random_state=1)
+    M = sp.random_array((n, n), density=0.005, random_state=1)
     A_general = sp.csr_array(M @ M.T + sp.eye_array(n) * 5)
+    # Arrows: 4 dense rows/columns (like pose columns) around a block-diagonal or a general block.
+    J_arrow = sp.hstack([sp.csr_array(rng.standard_normal((3 * n, 4))), sp.random_array((3 * n, n), density=0.002, random_state=2)])
+    A_arrow = sp.csr_array(sp.block_diag([np.zeros((4, 4)), A_block]) + J_arrow.T @ J_arrow / (3 * n))
+    C = np.zeros((n + 4, n + 4))
+    C[4:, :4] = 0.1 * rng.standard_normal((n, 4))
+    A_arrow_bd = sp.csr_array(sp.block_diag([50 * np.eye(4), A_block]) + sp.csr_array(C + C.T))
     B = rng.standard_normal((n, 4))
+    B_arrow = rng.standard_normal((n + 4, 3))
+    for A, kind in [(A_arrow, "arrow+splu"), (A_arrow_bd, "arrow+block_diagonal")]:
+        solve_fn, got = factorize_spd(A, "auto", dense_max_size=10)
+        assert got == kind
+        np.testing.assert_allclose(A @ solve_fn(B_arrow), B_arrow, atol=1e-8)
     cases = [
         (sp.diags_array(d, format="csr"), "auto", "diagonal"),
         (A_perm, "auto", "block_diagonal"),
