@@ -439,7 +439,7 @@ def eigen_report(
     units: Sequence[str] | None = None,
     thresholds: Sequence[float] | None = None,
     *,
-    max_condition: float = 1e4,
+    max_condition: float = 1e8,
 ) -> EigenReport:
     """Per-axis standard deviations and poorly constrained directions of a covariance.
 
@@ -455,7 +455,9 @@ def eigen_report(
         :data:`POSE_NAMES` / :data:`POSE_UNITS` for k = 6, else ``x0..`` and no unit.
     thresholds : per-axis "poorly constrained" standard deviations in display units; default
         :data:`POSE_THRESHOLDS` (5 cm, 0.5 deg) for k = 6, else 1.
-    max_condition : warn when the normalised covariance is worse conditioned than this.
+    max_condition : warn when the normalised covariance is worse conditioned than this (the
+        default, a 1e4 ratio of standard deviations, signals a nearly singular problem even when
+        every direction is within its threshold).
     """
     C = np.asarray(cov, dtype=float)
     k = C.shape[0]

@@ -505,7 +505,8 @@ def factorize_spd(
             for j in range(B2.shape[1]):
                 x, info = scipy.sparse.linalg.cg(A, B2[:, j], rtol=cg_rtol, maxiter=cg_maxiter, M=precond)
                 if info != 0:
-                    logger.warning("CG did not reach rtol=%g in %s iterations", cg_rtol, info)
+                    # An inexact step is fine for LM (the gain ratio judges it); say so quietly.
+                    logger.debug("CG did not reach rtol=%g in %s iterations", cg_rtol, info)
                 out[:, j] = x
             return out.reshape(B.shape)
 

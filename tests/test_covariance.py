@@ -281,7 +281,9 @@ def line_alignment_covariance(spread: float, rng: np.random.Generator) -> np.nda
 
 def test_eigen_report_flags_unconstrained_rotation(rng: np.random.Generator) -> None:
     cov = line_alignment_covariance(1e-3, rng)
-    rep = eigen_report(cov)
+    rep = eigen_report(cov, max_condition=1e6)
+    assert eigen_report(cov).condition_number == pytest.approx(rep.condition_number)
+    assert not any("condition number" in w for w in eigen_report(cov).warnings)  # default 1e8
     assert rep.names == POSE_NAMES and rep.units == ("m", "m", "m", "deg", "deg", "deg")
     np.testing.assert_allclose(rep.std[3:], np.degrees(np.sqrt(np.diag(cov)[3:])))
     np.testing.assert_allclose(rep.std[:3], np.sqrt(np.diag(cov)[:3]))
