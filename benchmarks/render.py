@@ -47,6 +47,7 @@ def main() -> None:
     ap.add_argument("--cache", default="out/odometry_kitti_sample.npz")
     args = ap.parse_args()
 
+    print(f"load average at start (2-core machine shared with other jobs): {os.getloadavg()}")
     seq = load_kitti_odometry(args.root, "00")
     Path(args.cache).parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -70,15 +71,26 @@ def main() -> None:
     render(proxy, cam, T_cam_world, pixels, 0, want_jacobians=True, config=config)
     print(f"warm-up (numba load/compile + casadi JIT): {time.perf_counter() - t0:.1f} s")
 
-    t_fwd, out = median_time(lambda: render(proxy, cam, T_cam_world, None, 0, config=config), args.runs)
-    print(f"full image {cam.width}x{cam.height}: visible Gaussians {out.n_visible}, pairs {out.n_pairs}, "
-          f"pairs composited {out.n_pairs_used}, covered pixels {(out.alpha > 0.5).mean():.1%}")
-    print(f"  forward: median {t_fwd:.3f} s over {args.runs} runs")
-    t_jac, outj = median_time(lambda: render(proxy, cam, T_cam_world, None, 0, want_jacobians=True, config=config),
-                              args.runs)
-    nnz = {k: v.nnz for k, v in outj.param_jacobians.items()}
-    print(f"  forward + all Jacobians: median {t_jac:.3f} s; nnz {nnz} (total {sum(nnz.values())})")
-    del outj
+    for label, cfg in (("default footprint 3.0 sigma", config),
+                       ("footprint 2.5 sigma", RenderConfig(footprint_sigma=2.5))):
+        render(proxy, cam, T_cam_world, None, 0, config=cfg)
+        t_fwd, out = median_time(lambda: render(proxy, cam, T_cam_world, None, 0, config=cfg), args.runs)
+        print(f"full image {cam.width}x{cam.height}, {label}: visible Gaussians {out.n_visible}, pairs {out.n_pairs}, "
+              f"pairs composited {out.n_pairs_used}, pixels with alpha > 0.5: {(out.alpha > 0.5).mean():.1%}")
+        print(f"  forward: median {t_fwd:.3f} s over {args.runs} runs")
+        t_jac, outj = median_time(lambda: render(proxy, cam, T_cam_world, None, 0, want_jacobians=True, config=cfg),
+                                  args.runs)
+        nnz = {k: v.nnz for k, v in outj.param_jacobians.items()}
+        print(f"  forward + all Jacobians: median {t_jac:.3f} s; nnz {nnz} (total {sum(nnz.values())})")
+        del outj
+        tracemalloc.start()
+        outj = render(proxy, cam, T_cam_world, None, 0, want_jacobians=True, config=cfg)
+        _, peak = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        del outj
+        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
+        print(f"  peak memory, forward + all Jacobians: tracemalloc {peak / 1024**3:.2f} GiB "
+              f"(numpy buffers; numba's own allocations are not traced); process max RSS so far {rss:.2f} GiB")
 
     # downstream paths at sampled pixels
     R_cam_lidar = np.eye(4)
@@ -97,13 +109,7 @@ def main() -> None:
     half = cam.scaled(0.5)
     t_h, o = median_time(lambda: render(proxy, half, T_cam_world, None, 0, True, config), args.runs)
     print(f"half resolution {half.width}x{half.height}, forward + all Jacobians: {t_h:.3f} s (pairs {o.n_pairs})")
-
-    tracemalloc.start()
-    render(proxy, cam, T_cam_world, None, 0, want_jacobians=True, config=config)
-    _, peak = tracemalloc.get_traced_memory()
-    tracemalloc.stop()
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
-    print(f"peak memory, forward + all Jacobians: tracemalloc {peak / 1024**3:.2f} GiB; process max RSS {rss:.2f} GiB")
+    print(f"load average at end: {os.getloadavg()}")
 
 
 if __name__ == "__main__":

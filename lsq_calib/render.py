@@ -301,7 +301,7 @@ def _add_pose(pose, row, ga, gz, da, jq, i):
 
 @nb.njit(cache=True, parallel=True)
 def _backward(
-    start, gauss, n_used, pair_a, px, py, gd, feat, jq, gid,
+    start, gauss, n_used, pair_a, px, py, gd, feat, jq_used, jq_row, gid,
     col_raw, dep_out, idep_out, acc_out, gain,
     want, want_pose, geo_mask, off_geo, off_opac, off_col, off_exp, frame,
     ip_c, d_c, i_c, pose_c, ip_d, d_d, i_d, pose_d, ip_id, d_id, i_id, pose_id, ip_a, d_a, i_a, pose_a,
@@ -311,7 +311,8 @@ def _backward(
     ``want`` (4,) bool: colour, depth, inverse depth, alpha requested; ``geo_mask`` (3,): means,
     log_scales, rotations requested; ``off_*``: column offsets of the blocks in the flat vector
     (-1: not requested). ``ip_*, d_*, i_*``: preallocated CSR (indptr, data, indices) per output
-    (colour rows ``p * C + c``); ``pose_*``: (rows, 6) dense pose Jacobians.
+    (colour rows ``p * C + c``); ``pose_*``: (rows, 6) dense pose Jacobians. ``jq_used[jq_row[i]]``
+    is the (6, 15) projection Jacobian of visible Gaussian ``i``.
     """
     n_s = px.size
     n_c = feat.shape[1]
@@ -337,6 +338,7 @@ def _backward(
             q_a = ip_a[p] if want[3] else 0
             for k in range(start[p], start[p] + n_used[p]):
                 i = gauss[k]
+                r = jq_row[i]
                 g = gid[i]
                 a = pair_a[k]
                 clamped = a < 0.0
@@ -370,30 +372,30 @@ def _backward(
                         d4 = -a * dx * dy
                         d5 = -0.5 * a * dy * dy
                         for j in range(15):
-                            da[j] = d0 * jq[i, 0, j] + d1 * jq[i, 1, j] + d3 * jq[i, 3, j] + d4 * jq[i, 4, j] + d5 * jq[i, 5, j]
+                            da[j] = d0 * jq_used[r, 0, j] + d1 * jq_used[r, 1, j] + d3 * jq_used[r, 3, j] + d4 * jq_used[r, 4, j] + d5 * jq_used[r, 5, j]
                 if want[0]:
                     for c in range(n_c):
-                        q = _write_row(d_c, i_c, q_c[c], g_c[c], 0.0, da, jq, i, g, geo_mask, off_geo, off_opac, da_dl)
+                        q = _write_row(d_c, i_c, q_c[c], g_c[c], 0.0, da, jq_used, r, g, geo_mask, off_geo, off_opac, da_dl)
                         if off_col >= 0:
                             d_c[q] = w * gain
                             i_c[q] = off_col + n_c * g + c
                             q += 1
                         q_c[c] = q
                         if want_pose:
-                            _add_pose(pose_c, p * n_c + c, g_c[c], 0.0, da, jq, i)
+                            _add_pose(pose_c, p * n_c + c, g_c[c], 0.0, da, jq_used, r)
                 if want[1]:
-                    q_d = _write_row(d_d, i_d, q_d, g_d, w, da, jq, i, g, geo_mask, off_geo, off_opac, da_dl)
+                    q_d = _write_row(d_d, i_d, q_d, g_d, w, da, jq_used, r, g, geo_mask, off_geo, off_opac, da_dl)
                     if want_pose:
-                        _add_pose(pose_d, p, g_d, w, da, jq, i)
+                        _add_pose(pose_d, p, g_d, w, da, jq_used, r)
                 if want[2]:
                     gz = -w / (z * z)
-                    q_id = _write_row(d_id, i_id, q_id, g_id, gz, da, jq, i, g, geo_mask, off_geo, off_opac, da_dl)
+                    q_id = _write_row(d_id, i_id, q_id, g_id, gz, da, jq_used, r, g, geo_mask, off_geo, off_opac, da_dl)
                     if want_pose:
-                        _add_pose(pose_id, p, g_id, gz, da, jq, i)
+                        _add_pose(pose_id, p, g_id, gz, da, jq_used, r)
                 if want[3]:
-                    q_a = _write_row(d_a, i_a, q_a, g_al, 0.0, da, jq, i, g, geo_mask, off_geo, off_opac, da_dl)
+                    q_a = _write_row(d_a, i_a, q_a, g_al, 0.0, da, jq_used, r, g, geo_mask, off_geo, off_opac, da_dl)
                     if want_pose:
-                        _add_pose(pose_a, p, g_al, 0.0, da, jq, i)
+                        _add_pose(pose_a, p, g_al, 0.0, da, jq_used, r)
                 T *= 1.0 - a
             if want[0] and off_exp >= 0:
                 for c in range(n_c):
@@ -443,9 +445,12 @@ class _Visible:
 
 
 @nb.njit(cache=True, parallel=True)
-def _precull(means, log_scales, opacity_logits, R, t, fx, fy, cx, cy, width, height, near, sigma, alpha_min, pad):
+def _precull(means, log_scales, opacity_logits, R, t, fx, fy, cx, cy, bounds, near, sigma, alpha_min, pad, sat, cell):
     """(G,) bool keep mask and (G,) camera depth: in front of ``near``, opacity above ``alpha_min``,
-    and the bounding sphere of ``sigma`` times the largest scale (plus ``pad`` px) touches the image."""
+    and the bounding sphere of ``sigma`` times the largest scale (plus ``pad`` px) touches the
+    pixel rectangle ``bounds = (u_min, u_max, v_min, v_max)`` and, when ``sat`` has more than one
+    row, a cell of the sample occupancy grid (summed-area table ``sat`` (ny+1, nx+1) of cells of
+    ``cell`` px from ``(bounds[0], bounds[2])``)."""
     G = means.shape[0]
     keep = np.zeros(G, dtype=np.bool_)
     z_out = np.empty(G)
@@ -462,17 +467,43 @@ def _precull(means, log_scales, opacity_logits, R, t, fx, fy, cx, cy, width, hei
         rad = sigma * math.exp(smax) * f / Z + pad
         uu = fx * X / Z + cx
         vv = fy * Y / Z + cy
-        keep[g] = (uu + rad > -0.5) and (uu - rad < width - 0.5) and (vv + rad > -0.5) and (vv - rad < height - 0.5)
+        inside = (uu + rad > bounds[0]) and (uu - rad < bounds[1]) and (vv + rad > bounds[2]) and (vv - rad < bounds[3])
+        if inside and sat.shape[0] > 1:
+            ny = sat.shape[0] - 1
+            nx = sat.shape[1] - 1
+            x0 = min(max(int((uu - rad - bounds[0]) // cell), 0), nx - 1)
+            x1 = min(max(int((uu + rad - bounds[0]) // cell), 0), nx - 1)
+            y0 = min(max(int((vv - rad - bounds[2]) // cell), 0), ny - 1)
+            y1 = min(max(int((vv + rad - bounds[2]) // cell), 0), ny - 1)
+            inside = sat[y1 + 1, x1 + 1] - sat[y0, x1 + 1] - sat[y1 + 1, x0] + sat[y0, x0] > 0
+        keep[g] = inside
     return keep, z_out
 
 
-def _project_visible(proxy, camera: Camera, T_cam_world: np.ndarray, config: RenderConfig) -> _Visible:
-    """Pre-cull in one pass (numba), sort survivors by depth, project them (casadi)."""
+def _project_visible(proxy, camera: Camera, T_cam_world: np.ndarray, config: RenderConfig,
+                     pixels: np.ndarray | None = None) -> _Visible:
+    """Pre-cull in one pass (numba) against the image or the samples' bounding box, sort the
+    survivors by depth, project them (casadi)."""
     R = np.ascontiguousarray(T_cam_world[:3, :3])
     t = np.ascontiguousarray(T_cam_world[:3, 3])
+    cell = 4.0
+    if pixels is None:
+        bounds = np.array([-0.5, camera.width - 0.5, -0.5, camera.height - 0.5])
+        sat = np.zeros((1, 1), dtype=np.int64)
+    else:
+        lo, hi = pixels.min(axis=0), pixels.max(axis=0)
+        bounds = np.array([lo[0] - 0.5, hi[0] + 0.5, lo[1] - 0.5, hi[1] + 0.5])
+        # occupancy of the samples on a grid of 4 px cells: Gaussians over empty cells are culled here,
+        # before the casadi projection
+        nx = int((bounds[1] - bounds[0]) // cell) + 1
+        ny = int((bounds[3] - bounds[2]) // cell) + 1
+        ix = ((pixels[:, 0] - bounds[0]) // cell).astype(np.int64)
+        iy = ((pixels[:, 1] - bounds[2]) // cell).astype(np.int64)
+        sat = np.zeros((ny + 1, nx + 1), dtype=np.int64)
+        sat[1:, 1:] = np.bincount(iy * nx + ix, minlength=nx * ny).reshape(ny, nx).cumsum(0).cumsum(1)
     keep, z = _precull(proxy.means, proxy.log_scales, proxy.opacity_logits, R, t, camera.fx, camera.fy, camera.cx,
-                       camera.cy, camera.width, camera.height, config.near, config.footprint_sigma, config.alpha_min,
-                       3.0 * math.sqrt(config.dilation) + 1.0)
+                       camera.cy, bounds, config.near, config.footprint_sigma, config.alpha_min,
+                       3.0 * math.sqrt(config.dilation) + 1.0, sat, cell)
     ids = np.flatnonzero(keep)
     ids = ids[np.argsort(z[ids], kind="stable")]
     kernel = get_kernel(config.jit, config.n_threads)
@@ -582,7 +613,7 @@ def render(
     gain, bias = (1.0, 0.0) if frame_index is None else (float(proxy.exposure[frame_index, 0]),
                                                           float(proxy.exposure[frame_index, 1]))
 
-    vis = _project_visible(proxy, camera, T_cam_world, config)
+    vis = _project_visible(proxy, camera, T_cam_world, config, pixels if n_s else None)
     if n_s == 0 or vis.ids.size == 0:
         return _empty_output(proxy, n_s, n_c, bias, want_jacobians, blocks, outputs)
     px = None if pixels is None else np.ascontiguousarray(pixels[:, 0])
@@ -629,16 +660,17 @@ def _jacobians(proxy, camera, T_cam_world, config, vis, start, gauss, n_used, pa
     off_exp = slices["exposure"].start if ("exposure" in blocks and frame_index is not None) else -1
     want_pose = "pose" in blocks
     need_jq = bool(geo_mask.any() or want_pose)
-    jq = np.zeros((vis.ids.size if need_jq else 1, 6, 15))  # only read when needed
+    jq = np.zeros((1, 6, 15))  # only read when needed
+    jq_row = np.zeros(vis.ids.size, dtype=np.int64)
     if need_jq:
-        # casadi Jacobians only for Gaussians that were actually composited
+        # casadi Jacobians only for Gaussians that were actually composited; jq_row maps to them
         used_g = np.flatnonzero(_used_gaussians(start, gauss, n_used, vis.ids.size))
+        jq_row[used_g] = np.arange(used_g.size)
         if used_g.size:
             kernel = get_kernel(config.jit, config.n_threads)
             ids = vis.ids[used_g]
-            proj = kernel.project(proxy.means[ids], proxy.log_scales[ids], proxy.rotations[ids], T_cam_world, camera,
-                                  config.dilation, want_jacobians=True)
-            jq[used_g] = proj.jacobian
+            jq = kernel.project(proxy.means[ids], proxy.log_scales[ids], proxy.rotations[ids], T_cam_world, camera,
+                                config.dilation, want_jacobians=True).jacobian
     per_pair_geo = 3 * int(geo_mask.sum()) + (1 if off_opac >= 0 else 0)
     want = np.array([o in outputs for o in OUTPUTS])
     indptr, data, indices, pose = [], [], [], []
@@ -651,8 +683,10 @@ def _jacobians(proxy, camera, T_cam_world, config, vis, start, gauss, n_used, pa
                 per_row = n_used * per_pair_geo
             ip = np.zeros(rows + 1, dtype=np.int64)
             np.cumsum(per_row, out=ip[1:])
+            if ip[-1] < np.iinfo(np.int32).max:  # scipy would otherwise copy the indices to int64
+                ip = ip.astype(np.int32)
         else:
-            ip = np.zeros(1, dtype=np.int64)
+            ip = np.zeros(1, dtype=np.int32)
         indptr.append(ip)
         data.append(np.empty(ip[-1]))
         indices.append(np.empty(ip[-1], dtype=np.int32))
@@ -660,7 +694,7 @@ def _jacobians(proxy, camera, T_cam_world, config, vis, start, gauss, n_used, pa
     args = []
     for o_idx in range(4):
         args += [indptr[o_idx], data[o_idx], indices[o_idx], pose[o_idx]]
-    _backward(start, gauss, n_used, pair_a, px, py, vis.gd, feat, jq,
+    _backward(start, gauss, n_used, pair_a, px, py, vis.gd, feat, jq, jq_row,
               vis.ids.astype(np.int64), col_raw, dep, idep, acc, gain, want, want_pose, geo_mask, off_geo, off_opac,
               off_col, off_exp, -1 if frame_index is None else int(frame_index), *args)
     pose_j, param_j = {}, {}

@@ -67,6 +67,17 @@ def test_sampled_pixels_match_reference_and_full_render(rng):
     np.testing.assert_allclose(samp.color, full.color[ij[:, 1] * CAM.width + ij[:, 0]], atol=1e-12)
 
 
+def test_sparse_samples_cull_gaussians_but_keep_the_result(rng):
+    """Few samples: most Gaussians are culled on the sample occupancy grid before projection."""
+    proxy = random_scene(rng, 50)
+    pixels = np.column_stack([rng.uniform(0, 39, 6), rng.uniform(0, 29, 6)])
+    out = render(proxy, CAM, np.eye(4), pixels, want_jacobians=True)
+    ref = reference_render(proxy, CAM, np.eye(4), pixels)
+    for name in OUTPUTS:
+        np.testing.assert_allclose(getattr(out, name), ref[name], atol=1e-9, err_msg=name)
+    assert 0 < out.n_visible < 50
+
+
 def test_pyramid_level_renders_same_scene(rng):
     proxy = random_scene(rng, 30)
     half = CAM.scaled(0.5)
