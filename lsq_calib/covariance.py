@@ -303,6 +303,8 @@ def robust_information(result: SolveResult) -> tuple[Matrix, np.ndarray, bool]:
     exact : False when a robust loss was used but no Jacobian was kept (B is the IRLS one).
     """
     info = result.information
+    if info.H is None:
+        raise ConfigError("no information matrix: the solve was matrix-free (linear_solver='cgnr')")
     rho1, psi1 = result.robust_weights, result.robust_curvature
     if np.array_equal(rho1, psi1):
         return info.H, rho1, True

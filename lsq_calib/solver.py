@@ -259,7 +259,10 @@ class SolverOptions:
     min_step_quality : a step is accepted when the gain ratio exceeds this.
     linear_solver : ``"auto"`` (dense Cholesky for small systems, else structure-aware sparse),
         ``"dense"``, ``"splu"`` or ``"cg"`` (Jacobi-preconditioned); applies to ``H_oo`` when
-        ``schur_block`` is set, else to the whole system.
+        ``schur_block`` is set, else to the whole system. ``"cgnr"`` is matrix-free: CG on the
+        normal equations with products ``Jw^T (Jw v)``, never forming ``H`` (for very many
+        parameters coupled by overlapping residuals, e.g. Gaussian geometry; no ``schur_block``;
+        the result's ``information.H`` is then ``None``).
     dense_max_size : ``"auto"`` uses dense Cholesky up to this many unknowns.
     cg_rtol, cg_maxiter : CG settings.
     block_diagonal_max : largest diagonal block size that ``"auto"`` inverts block by block.
@@ -283,7 +286,7 @@ class SolverOptions:
     min_diagonal: float = 1e-6
     max_diagonal: float = 1e32
     min_step_quality: float = 1e-3
-    linear_solver: Literal["auto", "dense", "splu", "cg"] = "auto"
+    linear_solver: Literal["auto", "dense", "splu", "cg", "cgnr"] = "auto"
     dense_max_size: int = 500
     cg_rtol: float = 1e-10
     cg_maxiter: int | None = None
@@ -310,8 +313,10 @@ class SolverOptions:
             raise ConfigError(f"lambda_rule must be 'nielsen' or 'fixed', got {self.lambda_rule!r}")
         if self.damping not in ("marquardt", "levenberg"):
             raise ConfigError(f"damping must be 'marquardt' or 'levenberg', got {self.damping!r}")
-        if self.linear_solver not in ("auto", "dense", "splu", "cg"):
-            raise ConfigError(f"linear_solver must be auto, dense, splu or cg, got {self.linear_solver!r}")
+        if self.linear_solver not in ("auto", "dense", "splu", "cg", "cgnr"):
+            raise ConfigError(f"linear_solver must be auto, dense, splu, cg or cgnr, got {self.linear_solver!r}")
+        if self.linear_solver == "cgnr" and self.schur_block is not None:
+            raise ConfigError("linear_solver 'cgnr' (matrix-free) cannot be combined with schur_block")
         if not (0 < self.min_diagonal <= self.max_diagonal):
             raise ConfigError("need 0 < min_diagonal <= max_diagonal")
 
@@ -336,14 +341,14 @@ class NormalEquations:
 
     Attributes
     ----------
-    H : (n, n) CSR ``Jw^T Jw`` (IRLS-weighted, undamped).
+    H : (n, n) CSR ``Jw^T Jw`` (IRLS-weighted, undamped); ``None`` after a matrix-free solve.
     g : (n,) gradient ``Jw^T ew`` of the robust cost.
     block_slices : optimised block name -> its columns.
     jacobian : (m, n) CSR whitened, IRLS-weighted Jacobian ``Jw`` (only with ``keep_jacobian``).
     residuals : (m,) whitened, IRLS-weighted residuals ``ew = sqrt(rho') w r``.
     """
 
-    H: sp.csr_array
+    H: sp.csr_array | None
     g: np.ndarray
     block_slices: Mapping[str, slice]
     jacobian: sp.csr_array | None
@@ -616,6 +621,7 @@ class _Linearisation:
     irls: list[np.ndarray]
     g: np.ndarray | None = None
     H_blocks: dict[tuple[int, int], np.ndarray | sp.csr_array] = field(default_factory=dict)
+    H_diag: np.ndarray | None = None  # diag(H), kept by matrix-free ("cgnr") linearisations
     Jw: list[dict[int, Jacobian]] = field(default_factory=list)
 
 
@@ -659,6 +665,7 @@ class _Problem:
                     raise ConfigError(f"term {name!r} depends on unknown parameter block {p!r}")
             self.term_active.append(tuple(sorted(self.index[p] for p in set(names) if p in self.index)))
         self.term_m: list[int | None] = [None] * len(self.terms)
+        self.matrix_free = options.linear_solver == "cgnr"
         self.n_evaluations = 0
         self.n_jacobian_evaluations = 0
 
@@ -689,6 +696,8 @@ class _Problem:
         lin = _Linearisation(cost=0.0, term_costs=[], r=[], w=[], irls=[])
         if want_jacobians:
             lin.g = np.zeros(self.n)
+            if self.matrix_free:
+                lin.H_diag = np.zeros(self.n)
             self.n_jacobian_evaluations += 1
         self.n_evaluations += 1
         for k, term in enumerate(self.terms):
@@ -748,6 +757,9 @@ class _Problem:
                 Ji = Jw_k[i]
                 gi = Ji.T @ ew
                 lin.g[self.offsets[i] : self.offsets[i + 1]] += np.asarray(gi).ravel()
+                if self.matrix_free:
+                    lin.H_diag[self.offsets[i] : self.offsets[i + 1]] += _column_sq_norms(Ji)
+                    continue
                 for j in active_idx[a:]:
                     lin.H_blocks[(i, j)] = _add_block(lin.H_blocks.get((i, j)), _tmul(Ji, Jw_k[j]))
             lin.Jw.append(Jw_k)
@@ -786,6 +798,14 @@ class _Problem:
 
     def hess_vec(self, lin: _Linearisation, dx: np.ndarray) -> np.ndarray:
         out = np.zeros(self.n)
+        if self.matrix_free:  # H dx = sum_k Jw_k^T (Jw_k dx), H never formed
+            for Jw_k in lin.Jw:
+                if not Jw_k:
+                    continue
+                Jv = sum(Jw_k[i] @ dx[self.offsets[i] : self.offsets[i + 1]] for i in Jw_k)
+                for i, J in Jw_k.items():
+                    out[self.offsets[i] : self.offsets[i + 1]] += np.asarray(J.T @ Jv).ravel()
+            return out
         for (i, j), blk in lin.H_blocks.items():
             si, sj = slice(self.offsets[i], self.offsets[i + 1]), slice(self.offsets[j], self.offsets[j + 1])
             out[si] += blk @ dx[sj]
@@ -810,17 +830,26 @@ class _StepSolver:
         self.lin = lin
         opt = problem.options
         n = problem.n
-        diag = np.zeros(n)
-        for i in range(len(problem.sizes)):
-            blk = lin.H_blocks.get((i, i))
-            if blk is not None:
-                diag[problem.offsets[i] : problem.offsets[i + 1]] = blk.diagonal()
+        if problem.matrix_free:
+            diag = lin.H_diag
+        else:
+            diag = np.zeros(n)
+            for i in range(len(problem.sizes)):
+                blk = lin.H_blocks.get((i, i))
+                if blk is not None:
+                    diag[problem.offsets[i] : problem.offsets[i + 1]] = blk.diagonal()
+        self.H_diag = diag
         if opt.damping == "marquardt":
             self.D = np.clip(diag, opt.min_diagonal, opt.max_diagonal)
         else:
             self.D = np.ones(n)
         self.g = lin.g
         nb = len(problem.sizes)
+        if problem.matrix_free:
+            self.schur = False
+            self.matrix_free = True
+            return
+        self.matrix_free = False
         if opt.schur_block is not None and nb > 1:
             s = problem.index[opt.schur_block]
             others = [i for i in range(nb) if i != s]
@@ -866,6 +895,8 @@ class _StepSolver:
     def step(self, lam: float) -> np.ndarray:
         """The damped step; raises numpy.linalg.LinAlgError when the system is singular."""
         damp = lam * self.D
+        if self.matrix_free:
+            return -self._cgnr(damp)
         if not self.schur:
             solve_fn, _ = self._factor(self._add_damping(self.H, damp))
             return -solve_fn(self.g)
@@ -882,6 +913,28 @@ class _StepSolver:
         dx[s] = dx_s
         dx[o] = -y - X @ dx_s
         return dx
+
+
+    def _cgnr(self, damp: np.ndarray) -> np.ndarray:
+        """``(H + damp) x = g`` by Jacobi-preconditioned CG with matrix-free products."""
+        n = self.problem.n
+        opt = self.problem.options
+        A = scipy.sparse.linalg.LinearOperator(
+            (n, n), matvec=lambda v: self.problem.hess_vec(self.lin, v) + damp * v, dtype=float
+        )
+        M = scipy.sparse.linalg.LinearOperator((n, n), matvec=lambda v: v / (self.H_diag + damp), dtype=float)
+        x, info = scipy.sparse.linalg.cg(A, self.g, rtol=opt.cg_rtol, maxiter=opt.cg_maxiter or 10 * n, M=M)
+        if info < 0:
+            raise np.linalg.LinAlgError(f"CG breakdown (info {info})")
+        return x
+
+
+def _column_sq_norms(J: Jacobian) -> np.ndarray:
+    """(n,) squared column norms of a dense or CSR matrix: ``diag(J^T J)``."""
+    if sp.issparse(J):
+        csr = sp.csr_array(J)
+        return np.bincount(csr.indices, weights=csr.data**2, minlength=csr.shape[1])
+    return np.einsum("ij,ij->j", J, J)
 
 
 def _as_blocks(values: Mapping[str, ParameterBlock | np.ndarray] | Sequence[ParameterBlock]) -> dict[str, ParameterBlock]:
@@ -1028,7 +1081,7 @@ def solve(
 
     slices = problem.slices()
     info = NormalEquations(
-        H=problem.assemble(lin, range(len(problem.sizes))),
+        H=None if problem.matrix_free else problem.assemble(lin, range(len(problem.sizes))),
         g=lin.g.copy(),
         block_slices=MappingProxyType(slices),
         jacobian=problem.jacobian(lin) if opt.keep_jacobian else None,

@@ -302,6 +302,23 @@ def test_schur_step_equals_full_step(coupled: bool, linear_solver: str, rng: np.
     assert schur.iterations[0].step_norm == pytest.approx(full.iterations[0].step_norm, rel=tol)
 
 
+@pytest.mark.parametrize("coupled", [False, True])
+def test_matrix_free_cgnr_step_equals_factorised_step(coupled: bool, rng: np.random.Generator) -> None:
+    block, T_true, c_true = arrow_problem(rng, m=3000, n_app=400, k=10, coupled=coupled)
+    x0 = {"T": ParameterBlock.se3("T", np.eye(4)), "c": ParameterBlock("c", np.full(400, 0.5))}
+    one = dict(max_iterations=1, ftol=0, xtol=0, gtol=0, cg_rtol=1e-14)
+    ref = solve([Term(block)], x0, ["T", "c"], SolverOptions(linear_solver="splu", **one))
+    free = solve([Term(block)], x0, ["T", "c"], SolverOptions(linear_solver="cgnr", **one))
+    assert free.information.H is None and ref.information.H is not None
+    np.testing.assert_allclose(free.values["T"], ref.values["T"], atol=1e-8)
+    np.testing.assert_allclose(free.values["c"], ref.values["c"], atol=1e-8)
+    # and it converges like the factorised solver
+    res = solve([Term(block)], x0, ["T", "c"], SolverOptions(linear_solver="cgnr", cg_rtol=1e-12))
+    np.testing.assert_allclose(res.values["T"], T_true, atol=1e-3)
+    with pytest.raises(ConfigError, match="cgnr"):
+        solve([Term(block)], x0, ["T", "c"], SolverOptions(linear_solver="cgnr", schur_block="T"))
+
+
 def test_schur_solve_recovers_truth(rng: np.random.Generator) -> None:
     block, T_true, c_true = arrow_problem(rng, m=20000, n_app=1000, k=10, noise=0.0)
     x0 = {"T": ParameterBlock.se3("T", np.eye(4)), "c": ParameterBlock("c", np.full(1000, 0.5))}
