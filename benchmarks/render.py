@@ -32,6 +32,7 @@ DEFAULT_ROOT = os.environ.get("LSQ_CALIB_KITTI_SAMPLE", str(Path(__file__).resol
 def median_time(fn, runs: int) -> tuple[float, object]:
     times, out = [], None
     for _ in range(runs):
+        out = None  # free the previous result first: full-image Jacobians take gigabytes
         t0 = time.perf_counter()
         out = fn()
         times.append(time.perf_counter() - t0)

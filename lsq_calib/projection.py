@@ -191,6 +191,11 @@ class ProjectionKernel:
         self._f_fwd, self._f_jac, self.compiled = _base_functions(jit)
         self._maps: dict[tuple[bool, int], ca.Function] = {}
 
+    #: Gaussians per mapped evaluation. casadi's ``map`` costs time linear in its size to build, so
+    #: two fixed sizes are built once and inputs are padded to a multiple of the small one.
+    CHUNK_LARGE = 4096
+    CHUNK_SMALL = 128
+
     def _mapped(self, jacobian: bool, n: int) -> ca.Function:
         key = (jacobian, n)
         f = self._maps.get(key)
@@ -200,10 +205,25 @@ class ProjectionKernel:
             # the virtual machine gains from a thread map.
             use_threads = self.n_threads > 1 and not self.compiled
             f = base.map(n, "thread", self.n_threads) if use_threads else base.map(n, "serial")
-            if len(self._maps) > 16:  # sizes change per frame: keep a small cache
-                self._maps.clear()
             self._maps[key] = f
         return f
+
+    def _evaluate(self, jacobian: bool, g: np.ndarray, cam: np.ndarray, outs: list[np.ndarray]) -> None:
+        """Evaluate over the rows of ``g`` (Gp, 9), Gp a multiple of CHUNK_SMALL, into ``outs``."""
+        Gp = g.shape[0]
+        n_cam = min(Gp, self.CHUNK_LARGE)
+        c = np.ascontiguousarray(np.broadcast_to(cam, (n_cam, N_CAM_IN)))
+        off = 0
+        while off < Gp:
+            n = self.CHUNK_LARGE if Gp - off >= self.CHUNK_LARGE else self.CHUNK_SMALL
+            # evaluate into numpy memory: casadi's DM conversion of big outputs costs more than the kernel
+            buf, evaluate = self._mapped(jacobian, n).buffer()
+            buf.set_arg(0, memoryview(g[off:off + n]))
+            buf.set_arg(1, memoryview(c[:n]))
+            for k, out in enumerate(outs):
+                buf.set_res(k, memoryview(out[off:off + n]))
+            evaluate()
+            off += n
 
     @staticmethod
     def camera_vector(T_cam_world: np.ndarray, camera: Camera, dilation: float, xi: np.ndarray | None = None) -> np.ndarray:
@@ -245,27 +265,24 @@ class ProjectionKernel:
             return Projection(np.zeros((0, 2)), z, np.zeros((0, 3)), np.zeros((0, 3)),
                               np.zeros((0, N_OUT, N_DIFF)) if want_jacobians else None)
         # casadi is column-major: a (9, G) casadi matrix is a C-ordered numpy (G, 9) array.
-        g = np.empty((G, N_GAUSS_IN))
-        g[:, 0:3] = means
-        g[:, 3:6] = log_scales
-        g[:, 6:9] = rotations
-        c = np.ascontiguousarray(np.broadcast_to(cam, (G, N_CAM_IN)))
-        q = np.empty((G, N_OUT))
-        cov2d = np.empty((G, 3))
-        # Evaluate into numpy memory (casadi's DM conversion of big outputs costs more than the kernel).
-        buf, evaluate = self._mapped(want_jacobians, G).buffer()
-        buf.set_arg(0, memoryview(g))
-        buf.set_arg(1, memoryview(c))
-        buf.set_res(0, memoryview(q))
-        buf.set_res(1, memoryview(cov2d))
+        Gp = -(-G // self.CHUNK_SMALL) * self.CHUNK_SMALL
+        g = np.zeros((Gp, N_GAUSS_IN))
+        g[:G, 0:3] = means
+        g[:G, 3:6] = log_scales
+        g[:G, 6:9] = rotations
+        g[G:, 2] = 1.0  # padding rows (their results are dropped)
+        q = np.empty((Gp, N_OUT))
+        cov2d = np.empty((Gp, 3))
+        outs = [q, cov2d]
+        if want_jacobians:
+            jac_flat = np.empty((Gp, N_OUT * N_DIFF))
+            outs.append(jac_flat)
+        self._evaluate(want_jacobians, g, cam, outs)
+        q, cov2d = q[:G], cov2d[:G]
         jac = None
         if want_jacobians:
-            jac_flat = np.empty((G, N_OUT * N_DIFF))
-            buf.set_res(2, memoryview(jac_flat))
-        evaluate()
-        if want_jacobians:
             # vec(dq) is column-major (row + 6 * col): (G, 15, 6) -> (G, 6, 15)
-            jac = np.ascontiguousarray(jac_flat.reshape(G, N_DIFF, N_OUT).transpose(0, 2, 1))
+            jac = np.ascontiguousarray(jac_flat[:G].reshape(G, N_DIFF, N_OUT).transpose(0, 2, 1))
         return Projection(
             uv=np.ascontiguousarray(q[:, 0:2]),
             depth=np.ascontiguousarray(q[:, 2]),

@@ -70,6 +70,18 @@ def test_kernel_jacobian_matches_finite_differences(rng):
     np.testing.assert_allclose(a.conic, b.conic, rtol=1e-9)
 
 
+def test_chunked_evaluation_matches_small_calls(rng):
+    """Inputs are padded and evaluated in fixed-size chunks: any size gives the same numbers."""
+    T = se3_exp(np.array([0.2, 0.1, -0.3, 0.1, 0.2, -0.1]))
+    means, ls, rot = scene(rng, ProjectionKernel.CHUNK_LARGE + 301, T)
+    k = ProjectionKernel(jit=False)
+    big = k.project(means, ls, rot, T, CAM, want_jacobians=True)
+    for lo, hi in [(0, 37), (4000, 4200), (len(means) - 5, len(means))]:
+        small = k.project(means[lo:hi], ls[lo:hi], rot[lo:hi], T, CAM, want_jacobians=True)
+        np.testing.assert_array_equal(small.jacobian, big.jacobian[lo:hi])
+        np.testing.assert_array_equal(small.conic, big.conic[lo:hi])
+
+
 def test_kernel_handles_empty_input_and_rejects_distortion():
     k = ProjectionKernel(jit=False)
     out = k.project(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)), np.eye(4), CAM, want_jacobians=True)
