@@ -2,8 +2,10 @@
 
 Pipeline (no Python loop over pixels or Gaussians):
 
-1. numpy pre-cull: means behind the camera (``z < near``) or whose bounding sphere of
-   ``footprint_sigma`` scales misses the image;
+1. pre-cull in one numba pass: means behind the camera (``z < near``), opacity below
+   ``alpha_min``, or a bounding sphere of ``footprint_sigma`` largest scales that misses the image
+   (full renders) or every occupied 4 px cell of the samples (sampled renders: Gaussians away
+   from the samples cost nothing after this pass);
 2. casadi projection kernel (:mod:`lsq_calib.projection`): pixel mean, depth, EWA conic;
 3. per-Gaussian footprint: the ellipse where ``alpha_i G_i(p) >= alpha_min`` and at most
    ``footprint_sigma`` Mahalanobis radii, ``r_i^2 = min(footprint_sigma^2, 2 ln(o_i / alpha_min))``;
