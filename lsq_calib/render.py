@@ -584,8 +584,9 @@ def render(
     proxy : :class:`~lsq_calib.proxy.GaussianProxy` (G Gaussians, C colour channels).
     camera : undistorted pinhole camera (use ``camera.scaled(s)`` for pyramid levels).
     T_cam_world : (4, 4) camera pose.
-    pixels : (P, 2) ``(u, v)`` sample positions (any real values), or ``None`` for every pixel
-        centre in row-major order (``camera.pixel_grid()``), P = H * W.
+    pixels : (P, 2) ``(u, v)`` sample positions (real values, within one image size of the
+        image), or ``None`` for every pixel centre in row-major order (``camera.pixel_grid()``),
+        P = H * W.
     frame_index : apply the exposure ``(gain, bias)`` of this frame to the colour, or ``None``.
     want_jacobians : also compute Jacobians.
     config : renderer settings.
@@ -611,6 +612,10 @@ def render(
         pixels = np.asarray(pixels, dtype=float).reshape(-1, 2)
         if not np.all(np.isfinite(pixels)):
             raise ConfigError("pixel samples must be finite")
+        far = (np.abs(pixels[:, 0] - camera.width / 2) > 1.5 * camera.width) | \
+              (np.abs(pixels[:, 1] - camera.height / 2) > 1.5 * camera.height)
+        if np.any(far):  # the sample grids span the samples' bounding box
+            raise ConfigError("pixel samples must lie within one image size of the image")
     n_s = camera.width * camera.height if pixels is None else pixels.shape[0]
     gain, bias = (1.0, 0.0) if frame_index is None else (float(proxy.exposure[frame_index, 0]),
                                                           float(proxy.exposure[frame_index, 1]))
