@@ -1,0 +1,494 @@
+"""``calibrate()``: block-coordinate Levenberg-Marquardt over the Gaussian proxy (the library call).
+
+Status: experimental. The schedule runs end to end, but on the synthetic default scene the
+appearance + extrinsic stage does not yet reduce a 2 deg / 0.2 m initial error: the proxy's
+colours, initialised by projecting the images under the initial extrinsic, absorb the
+misalignment (see the notes of issue 5). The CLI does not call it yet.
+
+Schedule (DESIGN.md section 5; the paper's gradient decoupling as block-coordinate descent)::
+
+    build the proxy from the accumulated scans under T_cam_lidar_init
+    for each pyramid level (coarse to fine):
+        for each round:
+            geometry   <- LM on sparse [+ dense] inverse depth        (extrinsic, appearance fixed)
+            appearance, T_cam_lidar <- LM on photometric [+ reprojection], Schur on T_cam_lidar
+                                                                       (geometry fixed)
+            stop when the extrinsic update is below tolerance
+    covariance of T_cam_lidar at the last appearance + extrinsic solution
+
+The first round's geometry stage is the warm-up (sparse depth only); dense depth joins from the
+second round on. With ``gradient_decoupling=False`` the two stages are replaced by one joint LM
+over every block and every residual (the paper's "Base").
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field, replace
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from .covariance import EigenReport, block_covariance, eigen_report
+from .datasets.base import Sequence
+from .errors import ConfigError, DegenerateError
+from .geometry import rotation_angle_deg, se3_inverse
+from .metrics import CalibrationError, calibration_error
+from .proxy import GaussianProxy, ProxyConfig, build_proxy
+from .render import RenderConfig
+from .residuals import (
+    APPEARANCE_BLOCKS,
+    EXTRINSIC,
+    GEOMETRY_BLOCKS,
+    DenseDepthResidual,
+    FrameSamples,
+    PhotometricResidual,
+    ReprojectionResidual,
+    VSM_BETA,
+    VSM_TAU,
+    SparseDepthResidual,
+    proxy_from_values,
+    proxy_values,
+)
+from .sampling import (
+    dense_inverse_depth_image,
+    gradient_pixel_samples,
+    lidar_inverse_depth_samples,
+    sample_image,
+)
+from .solver import ParameterBlock, SolveResult, SolverOptions, Term, solve
+
+log = logging.getLogger(__name__)
+
+ProgressCallback = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    """Settings of :func:`calibrate` (defaults live here only).
+
+    Attributes
+    ----------
+    pyramid_scales : image scales of the coarse-to-fine levels, relative to the dataset camera.
+    max_rounds : geometry / appearance+extrinsic alternations per level.
+    tol_rotation_deg, tol_translation_m : a round whose extrinsic update is below both ends the level.
+    geometry_iterations, appearance_iterations, joint_iterations : LM iterations per stage.
+    max_frames : frames that contribute residuals (evenly spread; all when the sequence is shorter).
+    photometric_pixels, depth_pixels, reprojection_pixels : samples per frame and level.
+    reprojection_offsets : frame offsets ``s`` of the reprojection pairs ``(t, t+s)``.
+    sigma_intensity : expected photometric noise, intensity units (images in [0, 1]).
+    sigma_inv_depth : expected inverse-depth noise, 1/m.
+    weight_reprojection, weight_sparse_depth, weight_dense_depth : the paper's lambdas.
+    loss, f_scale : robust loss of every term (IRLS) and its threshold in sigmas.
+    vsm_beta, vsm_tau : sharpness (1/m) and relative depth margin of the volumetric soft mask.
+    gradient_decoupling, dense_depth, soft_mask, reprojection : ablation switches.
+    appearance_solver : ``"cgnr"`` (matrix-free CG over extrinsic + appearance; measured 4x faster
+        on the synthetic default than ``"schur"``) or ``"schur"`` (Schur complement on the extrinsic,
+        sparse LU of the appearance block).
+    covariance_method : ``"sandwich"`` (frames and image tiles as independent groups) or ``"plain"``.
+    covariance_tile_px : tile edge of the sandwich groups, pixels of the finest level.
+    proxy, render : settings of the proxy construction and of the renderer.
+    seed : pixel sampling seed.
+    """
+
+    pyramid_scales: tuple[float, ...] = (0.25, 0.5)
+    max_rounds: int = 4
+    tol_rotation_deg: float = 0.005
+    tol_translation_m: float = 0.001
+    geometry_iterations: int = 3
+    appearance_iterations: int = 8
+    joint_iterations: int = 10
+    max_frames: int = 8
+    photometric_pixels: int = 3000
+    depth_pixels: int = 2000
+    reprojection_pixels: int = 1500
+    reprojection_offsets: tuple[int, ...] = (1,)
+    sigma_intensity: float = 0.03
+    sigma_inv_depth: float = 0.01
+    weight_reprojection: float = 0.5
+    weight_sparse_depth: float = 1.0
+    weight_dense_depth: float = 1.0
+    loss: str = "huber"
+    f_scale: float = 2.0
+    vsm_beta: float = VSM_BETA
+    vsm_tau: float = VSM_TAU
+    gradient_decoupling: bool = True
+    dense_depth: bool = True
+    soft_mask: bool = True
+    reprojection: bool = True
+    appearance_solver: str = "cgnr"
+    covariance_method: str = "sandwich"
+    covariance_tile_px: int = 32
+    proxy: ProxyConfig = field(default_factory=lambda: ProxyConfig(grayscale=True))
+    render: RenderConfig = field(default_factory=RenderConfig)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.pyramid_scales or min(self.pyramid_scales) <= 0 or max(self.pyramid_scales) > 1:
+            raise ConfigError("pyramid_scales must be a non-empty tuple of scales in (0, 1]")
+        if self.appearance_solver not in ("cgnr", "schur"):
+            raise ConfigError(f"appearance_solver must be 'cgnr' or 'schur', got {self.appearance_solver!r}")
+        if self.covariance_method not in ("sandwich", "plain"):
+            raise ConfigError(f"covariance_method must be 'sandwich' or 'plain', got {self.covariance_method!r}")
+        if self.max_rounds < 1 or self.max_frames < 2:
+            raise ConfigError("max_rounds >= 1 and max_frames >= 2 are required")
+
+    @property
+    def active_terms(self) -> tuple[str, ...]:
+        names = ["sparse_depth"]
+        if self.dense_depth:
+            names.append("dense_depth" + ("" if self.soft_mask else " (no soft mask)"))
+        names.append("photometric")
+        if self.reprojection:
+            names.append("reprojection")
+        return tuple(names)
+
+
+@dataclass(frozen=True)
+class StageRecord:
+    """One LM stage of the schedule."""
+
+    stage: str
+    level: float
+    round: int
+    status: int
+    message: str
+    n_iterations: int
+    initial_cost: float
+    final_cost: float
+    cost_history: tuple[float, ...]
+    delta_rotation_deg: float
+    delta_translation_m: float
+    wall_time_s: float
+
+
+@dataclass(frozen=True)
+class CalibrationResult:
+    """What :func:`calibrate` returns.
+
+    Attributes
+    ----------
+    T_cam_lidar, T_lidar_cam : (4, 4) estimated extrinsic and its inverse.
+    covariance : (6, 6) covariance of the left perturbation ``xi = [rho (m), phi (rad)]`` of
+        ``T_cam_lidar`` (``T_true ~= exp(xi) @ T_cam_lidar``): translation first, expressed in
+        the camera frame. Appearance and geometry are marginalised.
+    std_translation_m, std_rotation_deg : (3,) per-axis standard deviations (camera x, y, z).
+    eigen : eigen-decomposition of the covariance with poorly constrained directions.
+    covariance_method : how the covariance was corrected for correlated pixels.
+    stages : every LM stage in order, with status and cost history.
+    converged : the last level ended by the extrinsic tolerance (not by ``max_rounds``).
+    active_terms : residual blocks that were used; ablation switches in ``config``.
+    T_cam_lidar_init : the start.
+    pose_source : where the LiDAR poses came from.
+    error, error_init : errors against the ground truth (when the dataset has one).
+    warnings : poorly constrained directions and other findings the user must read.
+    timings_s : wall time per phase.
+    n_gaussians : size of the proxy.
+    config : the effective configuration.
+    """
+
+    T_cam_lidar: np.ndarray
+    T_lidar_cam: np.ndarray
+    covariance: np.ndarray
+    std_translation_m: np.ndarray
+    std_rotation_deg: np.ndarray
+    eigen: EigenReport
+    covariance_method: str
+    stages: tuple[StageRecord, ...]
+    converged: bool
+    active_terms: tuple[str, ...]
+    T_cam_lidar_init: np.ndarray
+    pose_source: str
+    error: CalibrationError | None
+    error_init: CalibrationError | None
+    warnings: tuple[str, ...]
+    timings_s: dict[str, float]
+    n_gaussians: int
+    config: CalibrationConfig
+    proxy: GaussianProxy = field(repr=False)
+
+
+# ---------------------------------------------------------------------------------- helpers
+def _select_frames(n: int, max_frames: int) -> np.ndarray:
+    return np.unique(np.linspace(0, n - 1, min(n, max_frames)).round().astype(int))
+
+
+def _gray(image_rgb: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(image_rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
+
+
+def _level_image(gray: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Image at a pyramid level: area-averaged, then lightly smoothed (a wider basin)."""
+    img = cv2.resize(gray, (width, height), interpolation=cv2.INTER_AREA) if gray.shape != (height, width) else gray
+    return cv2.GaussianBlur(img, (0, 0), 0.7)
+
+
+def _extrinsic_delta(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
+    d = T_b @ se3_inverse(T_a)
+    return float(rotation_angle_deg(d[:3, :3])), float(np.linalg.norm(T_b[:3, 3] - T_a[:3, 3]))
+
+
+class _Problem:
+    """Per-level data of the calibration: frames, images, depth targets, pixel samples."""
+
+    def __init__(self, sequence: Sequence, T_world_lidar: np.ndarray, frames: np.ndarray,
+                 grays: dict[int, np.ndarray], scans: dict[int, np.ndarray], map_world: np.ndarray,
+                 config: CalibrationConfig, scale: float, rng: np.random.Generator) -> None:
+        self.camera = sequence.camera.scaled(scale)
+        self.T_world_lidar = T_world_lidar
+        self.frames = frames
+        self.config = config
+        self.rng = rng
+        # every image a residual reads: the residual frames and the reprojection targets
+        self.images = {t: _level_image(g, self.camera.width, self.camera.height) for t, g in grays.items()}
+        self.scans = scans
+        self.map_world = map_world
+
+    # -- depth targets depend on the current rotation (virtual camera [R | 0])
+    def depth_samples(self, R_cam_lidar: np.ndarray) -> tuple[list[FrameSamples], list[FrameSamples]]:
+        cfg = self.config
+        sparse, dense = [], []
+        for t in self.frames:
+            px, inv = lidar_inverse_depth_samples(self.camera, R_cam_lidar, self.scans[t])
+            if len(px) > cfg.depth_pixels:
+                keep = self.rng.choice(len(px), cfg.depth_pixels, replace=False)
+                px, inv = px[keep], inv[keep]
+            sparse.append(FrameSamples(int(t), px, inv))
+            if cfg.dense_depth:
+                T_virtual = np.eye(4)
+                T_virtual[:3, :3] = R_cam_lidar
+                T_cam_world_virtual = T_virtual @ se3_inverse(self.T_world_lidar[t])
+                inv_img = dense_inverse_depth_image(self.camera, T_cam_world_virtual, self.map_world)
+                v, u = np.nonzero(inv_img > 0)
+                if len(u) > cfg.depth_pixels:
+                    keep = self.rng.choice(len(u), cfg.depth_pixels, replace=False)
+                    u, v = u[keep], v[keep]
+                dense.append(FrameSamples(int(t), np.c_[u, v].astype(float), inv_img[v, u]))
+        return sparse, dense
+
+    def photometric_samples(self) -> list[FrameSamples]:
+        out = []
+        for t in self.frames:
+            px = gradient_pixel_samples(self.images[t], self.config.photometric_pixels, self.rng)
+            out.append(FrameSamples(int(t), px, sample_image(self.images[t], px).reshape(len(px), -1)))
+        return out
+
+    def reprojection_pairs(self) -> list[tuple[FrameSamples, int]]:
+        pairs = []
+        for t in self.frames:
+            for s in self.config.reprojection_offsets:
+                target = int(t) + s
+                if target not in self.images:
+                    continue
+                px = gradient_pixel_samples(self.images[t], self.config.reprojection_pixels, self.rng)
+                pairs.append((FrameSamples(int(t), px, sample_image(self.images[t], px).reshape(len(px), -1)), target))
+        return pairs
+
+
+def _record(stage: str, level: float, rnd: int, res: SolveResult, T_before: np.ndarray, T_after: np.ndarray) -> StageRecord:
+    dr, dt = _extrinsic_delta(T_before, T_after)
+    log.info("%s (scale %.2f, round %d): cost %.4g -> %.4g in %d it (%s); extrinsic moved %.4f deg, %.4f m",
+             stage, level, rnd, res.initial_cost, res.cost, res.n_iterations, res.message, dr, dt)
+    return StageRecord(stage, level, rnd, res.status, res.message, res.n_iterations, res.initial_cost, res.cost,
+                       tuple(res.cost_history), dr, dt, res.wall_time_s)
+
+
+def needed_image_frames(frames: np.ndarray, offsets: tuple[int, ...], n: int, reprojection: bool) -> list[int]:
+    """Frames whose images the residuals read: the sampled frames and their reprojection targets."""
+    out = set(int(t) for t in frames)
+    if reprojection:
+        out |= {int(t) + s for t in frames for s in offsets if 0 <= int(t) + s < n}
+    return sorted(out)
+
+
+def calibrate(
+    sequence: Sequence,
+    config: CalibrationConfig = CalibrationConfig(),
+    T_cam_lidar_init: np.ndarray | None = None,
+    progress: ProgressCallback | None = None,
+) -> CalibrationResult:
+    """Estimate ``T_cam_lidar`` of a sequence, with its 6x6 covariance and diagnostics.
+
+    Parameters
+    ----------
+    sequence : frames with LiDAR poses (``sequence.T_world_lidar``; run
+        :func:`lsq_calib.odometry.estimate_lidar_poses` first for data without poses) and an
+        undistorted camera.
+    config : :class:`CalibrationConfig`.
+    T_cam_lidar_init : (4, 4) initial extrinsic; default the dataset's own initial guess.
+    progress : called with a short text before each stage (for progress bars).
+
+    Raises
+    ------
+    ConfigError : no poses, no initial extrinsic, a distorted camera.
+    DegenerateError : too few LiDAR or image samples to constrain the problem.
+    DivergedError : the optimisation produced non-finite values.
+    """
+    timings: dict[str, float] = {}
+    t_start = time.perf_counter()
+    if sequence.T_world_lidar is None:
+        raise ConfigError(f"{sequence.name} has no LiDAR poses: estimate them first (lsq_calib.odometry)")
+    if T_cam_lidar_init is None:
+        T_cam_lidar_init = sequence.T_cam_lidar_init
+    if T_cam_lidar_init is None:
+        raise ConfigError("no initial extrinsic: pass T_cam_lidar_init (e.g. lsq_calib.metrics.axis_aligned_extrinsic())")
+    T_init = np.asarray(T_cam_lidar_init, dtype=float)
+    T_world_lidar = np.asarray(sequence.T_world_lidar, dtype=float)
+    n = len(sequence)
+    rng = np.random.default_rng(config.seed)
+    say = progress or (lambda text: None)
+
+    say("building the Gaussian proxy")
+    t = time.perf_counter()
+    proxy = build_proxy(sequence, T_world_lidar, T_init, config.proxy)
+    timings["proxy"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    frames = _select_frames(n, config.max_frames)
+    image_frames = needed_image_frames(frames, config.reprojection_offsets, n, config.reprojection)
+    grays = {i: _gray(sequence.image(i)) for i in image_frames}
+    scans = {int(i): sequence.scan(int(i)) for i in frames}
+    map_world = proxy.means  # the accumulated, voxelised static map
+    timings["data"] = time.perf_counter() - t
+
+    values: dict[str, np.ndarray] = proxy_values(proxy)
+    blocks = {name: ParameterBlock(name, v) for name, v in values.items()}
+    blocks[EXTRINSIC] = ParameterBlock.se3(EXTRINSIC, T_init)
+    stages: list[StageRecord] = []
+    last_appearance: SolveResult | None = None
+    last_terms: list[Term] = []
+    converged = False
+    t = time.perf_counter()
+    for scale in config.pyramid_scales:
+        problem = _Problem(sequence, T_world_lidar, frames, grays, scans, map_world, config, scale, rng)
+        converged = False
+        for rnd in range(config.max_rounds):
+            T_before = blocks[EXTRINSIC].value
+            depth_terms = _depth_terms(problem, proxy, blocks[EXTRINSIC].value, config, warmup=(rnd == 0))
+            image_terms = _image_terms(problem, proxy, config)
+            if config.gradient_decoupling:
+                say(f"geometry (scale {scale:g}, round {rnd + 1})")
+                res = solve(depth_terms, blocks, list(GEOMETRY_BLOCKS),
+                            SolverOptions(max_iterations=config.geometry_iterations, linear_solver="cgnr",
+                                          cg_rtol=1e-4, cg_maxiter=100))
+                blocks = dict(res.blocks)
+                stages.append(_record("geometry", scale, rnd, res, T_before, blocks[EXTRINSIC].value))
+                say(f"appearance + extrinsic (scale {scale:g}, round {rnd + 1})")
+                res = solve(image_terms, blocks, [EXTRINSIC, *APPEARANCE_BLOCKS], _appearance_options(config))
+                last_terms = image_terms
+                stage_name = "appearance+extrinsic"
+            else:
+                say(f"joint (scale {scale:g}, round {rnd + 1})")
+                res = solve(depth_terms + image_terms, blocks, [EXTRINSIC, *APPEARANCE_BLOCKS, *GEOMETRY_BLOCKS],
+                            SolverOptions(max_iterations=config.joint_iterations, linear_solver="cgnr",
+                                          cg_rtol=1e-4, cg_maxiter=100))
+                last_terms = image_terms
+                stage_name = "joint"
+            blocks = dict(res.blocks)
+            last_appearance = res
+            stages.append(_record(stage_name, scale, rnd, res, T_before, blocks[EXTRINSIC].value))
+            dr, dtr = _extrinsic_delta(T_before, blocks[EXTRINSIC].value)
+            if dr < config.tol_rotation_deg and dtr < config.tol_translation_m:
+                converged = True
+                break
+    timings["optimisation"] = time.perf_counter() - t
+
+    T_est = blocks[EXTRINSIC].value
+    t = time.perf_counter()
+    assert last_appearance is not None
+    if last_appearance.information.H is None or last_appearance.information.jacobian is None:
+        # matrix-free solves keep no information matrix: linearise the image terms once more,
+        # geometry fixed, for the covariance of the extrinsic given the geometry
+        last_appearance = solve(last_terms, blocks, [EXTRINSIC, *APPEARANCE_BLOCKS],
+                                SolverOptions(max_iterations=0, linear_solver="cg", keep_jacobian=True))
+    group_ids = _covariance_groups(last_terms, last_appearance, config)
+    cov_est = block_covariance(last_appearance, EXTRINSIC, method=config.covariance_method,
+                               variance="mad", group_ids=group_ids, linear_solver="cg")
+    report = eigen_report(cov_est.cov)
+    timings["covariance"] = time.perf_counter() - t
+    timings["total"] = time.perf_counter() - t_start
+    warnings = list(report.warnings)
+    if not converged:
+        warnings.append(f"the extrinsic still moved in the last round (max_rounds={config.max_rounds}): "
+                        "not converged to tolerance")
+    gt = sequence.T_cam_lidar_gt
+    final_proxy = proxy_from_values(proxy, {k: b.value for k, b in blocks.items() if k != EXTRINSIC})
+    return CalibrationResult(
+        T_cam_lidar=T_est,
+        T_lidar_cam=se3_inverse(T_est),
+        covariance=cov_est.cov,
+        std_translation_m=report.std[:3],
+        std_rotation_deg=report.std[3:],
+        eigen=report,
+        covariance_method=cov_est.method,
+        stages=tuple(stages),
+        converged=converged,
+        active_terms=config.active_terms,
+        T_cam_lidar_init=T_init,
+        pose_source=sequence.pose_source,
+        error=None if gt is None else calibration_error(T_est, gt),
+        error_init=None if gt is None else calibration_error(T_init, gt),
+        warnings=tuple(warnings),
+        timings_s=timings,
+        n_gaussians=len(proxy.means),
+        config=config,
+        proxy=final_proxy,
+    )
+
+
+def _appearance_options(config: CalibrationConfig) -> SolverOptions:
+    if config.appearance_solver == "schur":
+        return SolverOptions(max_iterations=config.appearance_iterations, schur_block=EXTRINSIC, keep_jacobian=True)
+    return SolverOptions(max_iterations=config.appearance_iterations, linear_solver="cgnr", cg_rtol=1e-6,
+                         cg_maxiter=300)
+
+
+def _depth_terms(problem: _Problem, proxy: GaussianProxy, T_cam_lidar: np.ndarray, config: CalibrationConfig,
+                 warmup: bool) -> list[Term]:
+    sparse, dense = problem.depth_samples(T_cam_lidar[:3, :3])
+    if sum(len(s.pixels) for s in sparse) < 100:
+        raise DegenerateError("fewer than 100 LiDAR points project into the images: check the initial extrinsic")
+    w = 1.0 / config.sigma_inv_depth
+    terms = [Term(SparseDepthResidual(proxy, problem.camera, problem.T_world_lidar, sparse, config.render),
+                  weight=w * np.sqrt(config.weight_sparse_depth), loss=config.loss, f_scale=config.f_scale,
+                  name="sparse_depth")]
+    if config.dense_depth and not warmup and dense:
+        block = DenseDepthResidual(proxy, problem.camera, problem.T_world_lidar, dense, beta=config.vsm_beta,
+                                   tau=config.vsm_tau, use_soft_mask=config.soft_mask, render_config=config.render)
+        scale = w * np.sqrt(config.weight_dense_depth)
+        # the block's weights are sqrt(M W / sum(M W)); times sqrt(#samples) keeps the term's
+        # scale comparable with the sparse term's (a mean over pixels, as in the paper).
+        n_dense = sum(len(s.pixels) for s in dense)
+        terms.append(Term(block, weight=lambda v, b=block: scale * np.sqrt(n_dense) * b.weights(v),
+                          loss=config.loss, f_scale=config.f_scale, name="dense_depth"))
+    return terms
+
+
+def _image_terms(problem: _Problem, proxy: GaussianProxy, config: CalibrationConfig) -> list[Term]:
+    w = 1.0 / config.sigma_intensity
+    terms = [Term(PhotometricResidual(proxy, problem.camera, problem.T_world_lidar, problem.photometric_samples(),
+                                      config.render),
+                  weight=w, loss=config.loss, f_scale=config.f_scale, name="photometric")]
+    if config.reprojection:
+        pairs = problem.reprojection_pairs()
+        if pairs:
+            images = {t: img[:, :, None] for t, img in problem.images.items()}
+            terms.append(Term(ReprojectionResidual(proxy, problem.camera, problem.T_world_lidar, pairs, images,
+                                                   config.render),
+                              weight=w * np.sqrt(config.weight_reprojection), loss=config.loss,
+                              f_scale=config.f_scale, name="reprojection"))
+    return terms
+
+
+def _covariance_groups(terms: list[Term], result: SolveResult, config: CalibrationConfig) -> np.ndarray:
+    """Independent groups of the residual rows for the sandwich: (term, frame, image tile)."""
+    m = result.residuals.size
+    groups = np.zeros(m, dtype=np.int64)
+    offset = 0
+    for k, term in enumerate(terms):
+        rows = result.term_slices[term.name]
+        ids = term.block.sample_groups(config.covariance_tile_px)
+        groups[rows] = ids + offset
+        offset += int(ids.max()) + 1 if len(ids) else 0
+    return groups
