@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import warnings
 from pathlib import Path
 
 from . import __version__
@@ -49,6 +50,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", default=None, help="frame selection start:stop:step, e.g. 0:40:1 (default: all)")
     p.add_argument("--camera", default="cam2", choices=["cam2", "cam3"], help="KITTI camera to calibrate")
     p.add_argument("--init", default="auto", help=INIT_HELP)
+    p.add_argument(
+        "--synthetic",
+        default="default",
+        choices=sorted(__import__("lsq_calib.datasets.synthetic", fromlist=["PRESETS"]).PRESETS),
+        help="preset of the built-in synthetic scene (with --dataset synthetic)",
+    )
+    p.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="YAML/JSON file with sections synthetic, odometry, proxy (fields of those settings)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed for random initial perturbations and pixel sampling")
     p.add_argument("--out", type=Path, default=None, help="result folder (default: outputs/<dataset>-<time>)")
     p.add_argument("--force", action="store_true", help="allow writing into an existing, non-empty result folder")
@@ -59,11 +72,15 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``lsq-calib`` and ``python -m lsq_calib``; returns the exit code."""
     args = build_parser().parse_args(argv)
+    # numba falls back from an old TBB to OpenMP and says so on every run: not the user's concern
+    warnings.filterwarnings("ignore", message="The TBB threading layer requires")
     level = logging.WARNING if args.verbose == 0 else logging.INFO if args.verbose == 1 else logging.DEBUG
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    from .datasets.synthetic import PRESETS
     from .pipeline import RunConfig, run
 
     config = RunConfig(
+        synthetic=PRESETS[args.synthetic],
         dataset=args.dataset,
         seq=args.seq,
         root=args.root,
@@ -76,6 +93,8 @@ def main(argv: list[str] | None = None) -> int:
         force=args.force,
     )
     try:
+        if args.config is not None:
+            config = config.with_config_file(args.config)
         summary = run(config, show_progress=sys.stderr.isatty() or args.verbose > 0)
     except LsqCalibError as exc:
         print(f"lsq-calib: error: {exc}", file=sys.stderr)

@@ -24,6 +24,7 @@ from .initial import resolve_initial_extrinsic
 from .metrics import calibration_error
 from .odometry import OdometryConfig, cached_lidar_poses
 from .proxy import ProxyConfig
+from .datasets.synthetic import PRESETS, SyntheticConfig
 
 log = logging.getLogger(__name__)
 
@@ -42,9 +43,26 @@ class RunConfig:
     seed: int = 0
     out: Path | None = None
     force: bool = False
+    synthetic: SyntheticConfig = field(default_factory=lambda: PRESETS["default"])
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
     proxy: ProxyConfig = field(default_factory=ProxyConfig)
     overlay_frames: int = 3
+
+    def with_config_file(self, path: Path) -> "RunConfig":
+        """This config with the sections of a ``--config`` file applied (see :mod:`.config_file`)."""
+        from dataclasses import replace
+
+        from .config_file import apply_overrides, read_config_file
+
+        sections = read_config_file(path)
+        out = self
+        for name in ("synthetic", "odometry", "proxy"):
+            if name in sections:
+                out = replace(out, **{name: apply_overrides(getattr(out, name), sections[name], name)})
+        ignored = sorted(set(sections) - {"synthetic", "odometry", "proxy"})
+        if ignored:
+            log.warning("config sections %s are not used by this version's pipeline", ", ".join(ignored))
+        return out
 
 
 @dataclass(frozen=True)
@@ -87,7 +105,7 @@ def open_sequence(config: RunConfig) -> Sequence:
     if config.dataset == "synthetic":
         from .datasets.synthetic import load_synthetic
 
-        return load_synthetic(frames=config.frames)
+        return load_synthetic(config.synthetic, frames=config.frames)
     from .datasets.registry import open_dataset
 
     return open_dataset(

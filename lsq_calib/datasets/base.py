@@ -8,21 +8,24 @@ from typing import Callable
 import numpy as np
 
 from ..camera import Camera
-from ..errors import InputError
+from ..errors import ConfigError, InputError
 from .io import read_image, read_point_cloud
 
 
 def parse_frame_selection(text: str | None) -> slice:
-    """``"start:stop:step"`` (any part optional, Python slice semantics) -> slice. ``None`` -> all."""
+    """``"start:stop:step"`` (any part optional, Python slice semantics) -> slice. ``None`` -> all.
+
+    Raises :class:`ConfigError` for a malformed selection.
+    """
     if text is None or text == "":
         return slice(None)
     parts = text.split(":")
     if len(parts) > 3:
-        raise ValueError(f"frame selection '{text}' must look like start:stop:step")
+        raise ConfigError(f"frame selection '{text}' must look like start:stop:step")
     try:
         nums = [int(p) if p.strip() else None for p in parts]
     except ValueError:
-        raise ValueError(f"frame selection '{text}' must hold integers, like 0:40:2") from None
+        raise ConfigError(f"frame selection '{text}' must hold integers, like 0:40:2") from None
     if len(nums) == 1:  # a single number means "frames 0..n-1"
         return slice(0, nums[0])
     return slice(*nums)

@@ -14,6 +14,7 @@ Kinds here:
 * ``"kitti-raw"``: KITTI raw synced drive; ``path`` = the drive folder, ``root`` = optional
   calibration folder (default: the drive folder or its parent), ``camera``.
 * ``"folder"``: the generic folder format of :mod:`lsq_calib.datasets.folder`; ``path``.
+* ``"synthetic"``: the built-in synthetic scene (default preset), built once and cached.
 """
 from __future__ import annotations
 
@@ -47,7 +48,14 @@ def _open_folder(*, path: str | Path | None, frames: Any, **_: Any) -> Sequence:
     return load_folder(path, frames=frames)
 
 
+def _open_synthetic(*, frames: Any, **_: Any) -> Sequence:
+    from .synthetic import load_synthetic  # imports open3d's ray caster: only when asked for
+
+    return load_synthetic(frames=frames)
+
+
 DATASETS: dict[str, DatasetOpener] = {
+    "synthetic": _open_synthetic,
     "kitti": _open_kitti,
     "kitti-raw": _open_kitti_raw,
     "folder": _open_folder,
@@ -76,8 +84,5 @@ def open_dataset(
     if opener is None:
         raise ConfigError(f"unknown dataset kind '{kind}': choose one of {', '.join(sorted(DATASETS))}")
     if isinstance(frames, str):
-        try:
-            frames = parse_frame_selection(frames)
-        except ValueError as exc:
-            raise ConfigError(str(exc)) from None
+        frames = parse_frame_selection(frames)  # ConfigError when malformed
     return opener(root=root, seq=seq, camera=camera, frames=frames, path=path)
