@@ -72,8 +72,8 @@ def main() -> None:
     render(proxy, cam, T_cam_world, pixels, 0, want_jacobians=True, config=config)
     print(f"warm-up (numba load/compile + casadi JIT): {time.perf_counter() - t0:.1f} s")
 
-    for label, cfg in (("default footprint 3.0 sigma", config),
-                       ("footprint 2.5 sigma", RenderConfig(footprint_sigma=2.5))):
+    for label, cfg in (("default footprint 2.5 sigma", config),
+                       ("footprint 3.0 sigma", RenderConfig(footprint_sigma=3.0))):
         render(proxy, cam, T_cam_world, None, 0, config=cfg)
         t_fwd, out = median_time(lambda: render(proxy, cam, T_cam_world, None, 0, config=cfg), args.runs)
         print(f"full image {cam.width}x{cam.height}, {label}: visible Gaussians {out.n_visible}, pairs {out.n_pairs}, "

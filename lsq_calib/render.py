@@ -68,7 +68,8 @@ class RenderConfig:
     ----------
     dilation : added to the diagonal of each image covariance, px^2.
     near : Gaussians whose mean is closer than this (camera z, m) are culled.
-    footprint_sigma : largest Mahalanobis radius of a footprint.
+    footprint_sigma : largest Mahalanobis radius of a footprint (2.5 keeps the coverage of 3.0 on
+        real KITTI, 55.6 % against 55.8 % of pixels with alpha > 0.5, with 30 % fewer pairs).
     alpha_min : footprints end where ``o_i G_i`` falls below this (0 disables the bound).
     alpha_max : per-pair opacity clamp.
     transmittance_min : early termination threshold on ``T`` (0 disables early termination).
@@ -79,7 +80,7 @@ class RenderConfig:
 
     dilation: float = 0.3
     near: float = 0.2
-    footprint_sigma: float = 3.0
+    footprint_sigma: float = 2.5
     alpha_min: float = 1.0 / 255.0
     alpha_max: float = 0.99
     transmittance_min: float = 1e-4
