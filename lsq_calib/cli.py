@@ -35,9 +35,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--dataset",
         choices=["synthetic", "kitti", "kitti-raw", "folder"],
-        default="synthetic",
+        default=None,
         help="kind of data: the built-in synthetic scene, KITTI odometry (--root, --seq), "
-        "a KITTI raw drive (--path DRIVE_DIR), or the generic folder format (--path DIR)",
+        "a KITTI raw drive (--path DRIVE_DIR), or the generic folder format (--path DIR); "
+        "default: synthetic",
     )
     p.add_argument("--seq", default="0", help="KITTI odometry sequence number (5 or 05)")
     p.add_argument(
@@ -79,9 +80,15 @@ def main(argv: list[str] | None = None) -> int:
     from .datasets.synthetic import PRESETS
     from .pipeline import RunConfig, run
 
+    if args.dataset is None:
+        print(
+            f"lsq-calib: no --dataset given: running on the built-in synthetic street scene (preset "
+            f"'{args.synthetic}', built once and cached); see --help for KITTI and your own data",
+            file=sys.stderr,
+        )
     config = RunConfig(
         synthetic=PRESETS[args.synthetic],
-        dataset=args.dataset,
+        dataset=args.dataset or "synthetic",
         seq=args.seq,
         root=args.root,
         path=args.path,

@@ -56,8 +56,9 @@ def test_run_on_tiny_synthetic_scene_writes_result_folder(tiny_config: Path, tmp
     assert np.loadtxt(out / "poses_T_world_lidar.txt").shape == (3, 12)
     config = json.loads((out / "config.json").read_text())
     assert config["synthetic"]["n_frames"] == 3 and config["proxy"]["voxel_size"] == 0.3
-    table = capsys.readouterr().out
-    assert "initial error" in table and "calibration solver" in table
+    captured = capsys.readouterr()
+    assert "initial error" in captured.out and "calibration solver" in captured.out
+    assert "no --dataset given: running on the built-in synthetic street scene" in captured.err
 
 
 def test_existing_result_folder_is_not_overwritten(tiny_config: Path, tmp_path: Path, capsys) -> None:
