@@ -355,8 +355,10 @@ def block_covariance(
     if block not in info.block_slices:
         raise ConfigError(f"block {block!r} was not optimised; optimised: {list(info.block_slices)}")
     keep = info.block_slices[block]
-    m, n = info.residuals.size, info.n_parameters
+    m = info.residuals.size
     B, curvature, _ = robust_information(result)
+    # parameters no residual touches carry no information and take no degree of freedom
+    n = int(np.count_nonzero(B.diagonal() > 0)) if sp.issparse(B) else int(np.count_nonzero(np.diag(B) > 0))
     e = result.whitened_residuals
     if variance == "none":
         scale = 1.0

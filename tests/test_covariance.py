@@ -81,6 +81,25 @@ def test_marginal_ignores_unobserved_parameters(rng: np.random.Generator) -> Non
     np.testing.assert_allclose(cov, np.linalg.inv(H)[:6, :6], rtol=1e-10)
 
 
+def test_block_covariance_dof_ignores_untouched_parameters(rng: np.random.Generator) -> None:
+    # 30 residuals, 3 observed parameters and 100 that no residual touches (as for Gaussians
+    # outside every sampled pixel): the variance must use m - 3 degrees of freedom, not m - 103
+    A = rng.normal(size=(30, 3))
+    y = A @ np.array([1.0, -2.0, 0.5]) + 0.1 * rng.normal(size=30)
+    block = FunctionBlock(
+        ("x", "unused"),
+        lambda v: A @ v["x"] - y,
+        lambda v, active: {n: (A if n == "x" else sp.csr_array((30, 100))) for n in active},
+    )
+    res = solve([Term(block)], {"x": np.zeros(3), "unused": np.zeros(100)}, ["x", "unused"],
+                SolverOptions(linear_solver="splu"))
+    cov = block_covariance(res, "x", variance="classic")
+    r = A @ res.values["x"] - y
+    expected = (r @ r) / (30 - 3) * np.linalg.inv(A.T @ A)
+    np.testing.assert_allclose(cov.cov, expected, rtol=1e-8)
+    assert cov.dof == 27
+
+
 def test_marginal_raises_on_unconstrained_direction(rng: np.random.Generator) -> None:
     J = rng.standard_normal((50, 6))
     J[:, 4] = 0.0
