@@ -85,3 +85,10 @@ def test_from_file_errors_name_the_file(tmp_path):
     bad.write_text("{not json")
     with pytest.raises(InputError, match="cannot parse"):
         Camera.from_file(bad)
+
+
+def test_shipped_example_intrinsics_read():
+    path = __import__("pathlib").Path(__file__).resolve().parents[1] / "data" / "example_intrinsics.yaml"
+    cam = Camera.from_file(path)
+    assert (cam.width, cam.height, cam.fx, cam.cx) == (1242, 375, 721.5377, 609.5593)
+    assert not cam.has_distortion

@@ -9,23 +9,13 @@ import pytest
 
 from lsq_calib.cli import build_parser, main
 
-TINY = """
-synthetic:
-  n_frames: 3
-  image_scale: 0.25
-  supersample: 1
-  lidar_azimuth_step_deg: 0.6
-proxy:
-  voxel_size: 0.3
-"""
+DATA = Path(__file__).resolve().parents[1] / "data"
 
 
 @pytest.fixture(scope="module")
-def tiny_config(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    folder = tmp_path_factory.mktemp("cli")
-    path = folder / "tiny.yaml"
-    path.write_text(TINY)
-    return path
+def tiny_config() -> Path:
+    """The shipped 3-frame quarter-resolution synthetic scene."""
+    return DATA / "tiny_synthetic.yaml"
 
 
 @pytest.fixture(autouse=True)
