@@ -83,6 +83,10 @@ class CalibrationConfig:
     loss, f_scale : robust loss of every term (IRLS) and its threshold in sigmas.
     vsm_beta, vsm_tau : sharpness (1/m) and relative depth margin of the volumetric soft mask.
     gradient_decoupling, dense_depth, soft_mask, reprojection : ablation switches.
+    appearance_prefit_iterations : LM iterations on colours and exposures alone (extrinsic fixed) at
+        the start of each level. Off by default: with it, the following appearance + extrinsic
+        stage did not move the extrinsic at all (0.0002 deg from a 2 deg start), which shows the
+        photometric term with free colours has a stationary point at the start.
     appearance_solver : ``"cgnr"`` (matrix-free CG over extrinsic + appearance; measured 4x faster
         on the synthetic default than ``"schur"``) or ``"schur"`` (Schur complement on the extrinsic,
         sparse LU of the appearance block).
@@ -117,6 +121,7 @@ class CalibrationConfig:
     dense_depth: bool = True
     soft_mask: bool = True
     reprojection: bool = True
+    appearance_prefit_iterations: int = 0
     appearance_solver: str = "cgnr"
     covariance_method: str = "sandwich"
     covariance_tile_px: int = 32
@@ -363,10 +368,21 @@ def calibrate(
     for scale in config.pyramid_scales:
         problem = _Problem(sequence, T_world_lidar, frames, grays, scans, map_world, config, scale, rng)
         converged = False
+        # one set of image samples per level: a new draw each round let colours seen by few
+        # samples drift and made each round's first cost jump by an order of magnitude
+        image_terms = _image_terms(problem, proxy, config)
+        if config.appearance_prefit_iterations > 0:
+            # fit the appearance to this level's samples before the extrinsic may move
+            say(f"appearance (scale {scale:g})")
+            T_before = blocks[EXTRINSIC].value
+            res = solve(image_terms, blocks, list(APPEARANCE_BLOCKS),
+                        replace(_appearance_options(config), max_iterations=config.appearance_prefit_iterations,
+                                schur_block=None, keep_jacobian=False))
+            blocks = dict(res.blocks)
+            stages.append(_record("appearance", scale, -1, res, T_before, blocks[EXTRINSIC].value))
         for rnd in range(config.max_rounds):
             T_before = blocks[EXTRINSIC].value
             depth_terms = _depth_terms(problem, proxy, blocks[EXTRINSIC].value, config, warmup=(rnd == 0))
-            image_terms = _image_terms(problem, proxy, config)
             if config.gradient_decoupling:
                 say(f"geometry (scale {scale:g}, round {rnd + 1})")
                 res = solve(depth_terms, blocks, list(GEOMETRY_BLOCKS),
