@@ -94,7 +94,7 @@ class RunSummary:
         rows.append(("time", ", ".join(f"{k} {v:.1f} s" for k, v in self.timings_s.items())))
         rows.append(("stages done", ", ".join(self.stages_done)))
         if self.stages_missing:
-            rows.append(("not yet run", ", ".join(self.stages_missing) + " (not implemented in this version)"))
+            rows.append(("not yet run", ", ".join(self.stages_missing) + " (experimental in lsq_calib.calibrate, not yet run by the CLI: see the README)"))
         rows.append(("results", str(self.out_dir)))
         width = max(len(k) for k, _ in rows)
         return "\n".join(f"{k.ljust(width)}  {v}" for k, v in rows)
