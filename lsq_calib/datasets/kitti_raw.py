@@ -50,7 +50,7 @@ log = logging.getLogger(__name__)
 EARTH_RADIUS_M = 6378137.0
 
 _LAYOUT_HINT = (
-    "a KITTI raw drive folder (…_drive_XXXX_sync) holds image_0i/data/*.png and "
+    "a KITTI raw drive folder (…_drive_NNNN_sync) holds image_0i/data/*.png and "
     "velodyne_points/data/*.bin; calib_cam_to_cam.txt and calib_velo_to_cam.txt sit in it or in its parent"
 )
 
@@ -170,7 +170,7 @@ def load_kitti_raw(
 
     Parameters
     ----------
-    drive_dir : the ``..._drive_XXXX_sync`` folder.
+    drive_dir : the ``..._drive_NNNN_sync`` folder.
     calib_dir : folder with ``calib_cam_to_cam.txt`` and ``calib_velo_to_cam.txt``; default: the
         drive folder if it holds them, else its parent (the date folder).
     camera : ``"cam2"`` (default), ``"cam3"``, ``"cam0"`` or ``"cam1"``.

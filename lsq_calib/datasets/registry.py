@@ -38,7 +38,7 @@ def _open_kitti(*, root: str | Path | None, seq: int | str | None, camera: str, 
 
 def _open_kitti_raw(*, root: str | Path | None, path: str | Path | None, camera: str, frames: Any, **_: Any) -> Sequence:
     if path is None:
-        raise ConfigError("dataset 'kitti-raw' needs path: the ..._drive_XXXX_sync folder")
+        raise ConfigError("dataset 'kitti-raw' needs path: the ..._drive_NNNN_sync folder")
     return load_kitti_raw(path, calib_dir=root, camera=camera, frames=frames)
 
 
