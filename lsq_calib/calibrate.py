@@ -83,6 +83,11 @@ class CalibrationConfig:
     loss, f_scale : robust loss of every term (IRLS) and its threshold in sigmas.
     vsm_beta, vsm_tau : sharpness (1/m) and relative depth margin of the volumetric soft mask.
     gradient_decoupling, dense_depth, soft_mask, reprojection : ablation switches.
+    min_diagonal : floor of the Marquardt damping diagonal, in whitened units (1/sigma^2 per unit of
+        the parameter): Gaussians that a few samples barely see got logit and colour steps of 1e5
+        with the solver's default floor (1e-6) and every geometry step was rejected.
+    geometry_initial_lambda : initial LM damping of the geometry stage (the splat geometry is
+        strongly non-linear: at 1e-3 the first steps moved means by tens of metres).
     appearance_prefit_iterations : LM iterations on colours and exposures alone (extrinsic fixed) at
         the start of each level. Off by default: with it, the following appearance + extrinsic
         stage did not move the extrinsic at all (0.0002 deg from a 2 deg start), which shows the
@@ -122,6 +127,8 @@ class CalibrationConfig:
     soft_mask: bool = True
     reprojection: bool = True
     appearance_prefit_iterations: int = 0
+    min_diagonal: float = 1.0
+    geometry_initial_lambda: float = 10.0
     appearance_solver: str = "cgnr"
     covariance_method: str = "sandwich"
     covariance_tile_px: int = 32
@@ -387,7 +394,8 @@ def calibrate(
                 say(f"geometry (scale {scale:g}, round {rnd + 1})")
                 res = solve(depth_terms, blocks, list(GEOMETRY_BLOCKS),
                             SolverOptions(max_iterations=config.geometry_iterations, linear_solver="cgnr",
-                                          cg_rtol=1e-4, cg_maxiter=100))
+                                          cg_rtol=1e-4, cg_maxiter=100, min_diagonal=config.min_diagonal,
+                                          initial_lambda=config.geometry_initial_lambda))
                 blocks = dict(res.blocks)
                 stages.append(_record("geometry", scale, rnd, res, T_before, blocks[EXTRINSIC].value))
                 say(f"appearance + extrinsic (scale {scale:g}, round {rnd + 1})")
@@ -398,7 +406,8 @@ def calibrate(
                 say(f"joint (scale {scale:g}, round {rnd + 1})")
                 res = solve(depth_terms + image_terms, blocks, [EXTRINSIC, *APPEARANCE_BLOCKS, *GEOMETRY_BLOCKS],
                             SolverOptions(max_iterations=config.joint_iterations, linear_solver="cgnr",
-                                          cg_rtol=1e-4, cg_maxiter=100))
+                                          cg_rtol=1e-4, cg_maxiter=100, min_diagonal=config.min_diagonal,
+                                          initial_lambda=config.geometry_initial_lambda))
                 last_terms = image_terms
                 stage_name = "joint"
             blocks = dict(res.blocks)
@@ -455,9 +464,10 @@ def calibrate(
 
 def _appearance_options(config: CalibrationConfig) -> SolverOptions:
     if config.appearance_solver == "schur":
-        return SolverOptions(max_iterations=config.appearance_iterations, schur_block=EXTRINSIC, keep_jacobian=True)
+        return SolverOptions(max_iterations=config.appearance_iterations, schur_block=EXTRINSIC, keep_jacobian=True,
+                             min_diagonal=config.min_diagonal)
     return SolverOptions(max_iterations=config.appearance_iterations, linear_solver="cgnr", cg_rtol=1e-6,
-                         cg_maxiter=300)
+                         cg_maxiter=300, min_diagonal=config.min_diagonal)
 
 
 def _depth_terms(problem: _Problem, proxy: GaussianProxy, T_cam_lidar: np.ndarray, config: CalibrationConfig,
