@@ -186,7 +186,8 @@ class CalibrationResult:
         ``T_cam_lidar`` (``T_true ~= exp(xi) @ T_cam_lidar``): translation first, expressed in
         the camera frame. Appearance and geometry are marginalised.
     std_translation_m, std_rotation_deg : (3,) per-axis standard deviations (camera x, y, z).
-    eigen : eigen-decomposition of the covariance with poorly constrained directions.
+    eigen : eigen-decomposition of the covariance with poorly constrained directions (``None``, and
+        the covariance NaN, when the information cannot determine it; ``warnings`` says why).
     covariance_method : how the covariance was corrected for correlated pixels.
     stages : every LM stage in order, with status and cost history.
     converged : the last level ended by the extrinsic tolerance (not by ``max_rounds``).
@@ -205,7 +206,7 @@ class CalibrationResult:
     covariance: np.ndarray
     std_translation_m: np.ndarray
     std_rotation_deg: np.ndarray
-    eigen: EigenReport
+    eigen: EigenReport | None
     covariance_method: str
     stages: tuple[StageRecord, ...]
     converged: bool
@@ -428,12 +429,20 @@ def calibrate(
         last_appearance = solve(last_terms, blocks, [EXTRINSIC, *APPEARANCE_BLOCKS],
                                 SolverOptions(max_iterations=0, linear_solver="cg", keep_jacobian=True))
     group_ids = _covariance_groups(last_terms, last_appearance, config)
-    cov_est = block_covariance(last_appearance, EXTRINSIC, method=config.covariance_method,
-                               variance="mad", group_ids=group_ids, linear_solver="cg")
-    report = eigen_report(cov_est.cov)
+    warnings: list[str] = []
+    try:
+        cov_est = block_covariance(last_appearance, EXTRINSIC, method=config.covariance_method,
+                                   variance="mad", group_ids=group_ids, linear_solver="cg")
+        covariance, covariance_method = cov_est.cov, cov_est.method
+        report: EigenReport | None = eigen_report(covariance)
+        std = report.std
+        warnings += report.warnings
+    except DegenerateError as exc:
+        # e.g. fewer image samples than observed colours: the extrinsic's marginal is undefined
+        covariance, covariance_method, report, std = np.full((6, 6), np.nan), "none", None, np.full(6, np.nan)
+        warnings.append(f"no covariance: {exc}")
     timings["covariance"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t_start
-    warnings = list(report.warnings)
     if not converged:
         warnings.append(f"the extrinsic still moved in the last round (max_rounds={config.max_rounds}): "
                         "not converged to tolerance")
@@ -442,11 +451,11 @@ def calibrate(
     return CalibrationResult(
         T_cam_lidar=T_est,
         T_lidar_cam=se3_inverse(T_est),
-        covariance=cov_est.cov,
-        std_translation_m=report.std[:3],
-        std_rotation_deg=report.std[3:],
+        covariance=covariance,
+        std_translation_m=std[:3],
+        std_rotation_deg=std[3:],
         eigen=report,
-        covariance_method=cov_est.method,
+        covariance_method=covariance_method,
         stages=tuple(stages),
         converged=converged,
         active_terms=config.active_terms,
