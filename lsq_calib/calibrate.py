@@ -414,6 +414,9 @@ def calibrate(
             blocks = dict(res.blocks)
             last_appearance = res
             stages.append(_record(stage_name, scale, rnd, res, T_before, blocks[EXTRINSIC].value))
+            if sequence.T_cam_lidar_gt is not None:
+                err = calibration_error(blocks[EXTRINSIC].value, sequence.T_cam_lidar_gt)
+                log.info("error against the ground truth: E_r %.4f deg, E_t %.4f m", err.rotation_deg, err.translation_m)
             dr, dtr = _extrinsic_delta(T_before, blocks[EXTRINSIC].value)
             if dr < config.tol_rotation_deg and dtr < config.tol_translation_m:
                 converged = True
