@@ -33,7 +33,7 @@ import numpy as np
 from .covariance import EigenReport, block_covariance, eigen_report
 from .datasets.base import Sequence
 from .errors import ConfigError, DegenerateError
-from .geometry import rotation_angle_deg, se3_inverse
+from .geometry import se3_inverse
 from .metrics import CalibrationError, calibration_error
 from .proxy import GaussianProxy, ProxyConfig, build_proxy
 from .render import RenderConfig
@@ -238,8 +238,9 @@ def _level_image(gray: np.ndarray, width: int, height: int) -> np.ndarray:
 
 
 def _extrinsic_delta(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
-    d = T_b @ se3_inverse(T_a)
-    return float(rotation_angle_deg(d[:3, :3])), float(np.linalg.norm(T_b[:3, 3] - T_a[:3, 3]))
+    """(degrees, metres) between two extrinsics: the paper's E_r and E_t of one against the other."""
+    d = calibration_error(T_b, T_a)
+    return d.rotation_deg, d.translation_m
 
 
 class _Problem:
@@ -524,7 +525,7 @@ def _covariance_groups(terms: list[Term], result: SolveResult, config: Calibrati
     m = result.residuals.size
     groups = np.zeros(m, dtype=np.int64)
     offset = 0
-    for k, term in enumerate(terms):
+    for term in terms:
         rows = result.term_slices[term.name]
         ids = term.block.sample_groups(config.covariance_tile_px)
         groups[rows] = ids + offset

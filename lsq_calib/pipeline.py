@@ -259,7 +259,7 @@ def _write_proxy_render(proxy, sequence: Sequence, T_cam_lidar: np.ndarray, out_
     import cv2
 
     from .render import render
-    from .viz import save_png
+    from .viz import depth_colours, save_png
 
     camera = sequence.camera.scaled(0.5)
     T_cam_world = T_cam_lidar @ se3_inverse(sequence.T_world_lidar[0])
@@ -267,11 +267,10 @@ def _write_proxy_render(proxy, sequence: Sequence, T_cam_lidar: np.ndarray, out_
     colour = np.clip(out.color.reshape(camera.height, camera.width, -1), 0, 1)
     if colour.shape[2] == 1:
         colour = np.repeat(colour, 3, axis=2)
-    depth = out.depth.reshape(camera.height, camera.width)
-    valid = out.alpha.reshape(camera.height, camera.width) > 0.5
-    inv = np.where(valid, 1.0 / np.maximum(depth, 1e-3), 0.0)
-    inv8 = (255 * np.clip(inv / max(np.percentile(inv[valid], 99), 1e-6) if valid.any() else inv, 0, 1)).astype(np.uint8)
-    depth_rgb = cv2.cvtColor(cv2.applyColorMap(inv8, cv2.COLORMAP_TURBO), cv2.COLOR_BGR2RGB)
+    valid = out.alpha > 0.5
+    # expected termination depth (depth / alpha), in the colours of the LiDAR overlays
+    depth_rgb = depth_colours(out.depth / np.maximum(out.alpha, 1e-6))
     depth_rgb[~valid] = 0
+    depth_rgb = depth_rgb.reshape(camera.height, camera.width, 3)
     image = cv2.resize(sequence.image(0), (camera.width, camera.height), interpolation=cv2.INTER_AREA)
     save_png(out_dir / "proxy_render_frame0.png", np.vstack([image, (255 * colour).astype(np.uint8), depth_rgb]))

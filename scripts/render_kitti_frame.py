@@ -23,15 +23,15 @@ from lsq_calib.geometry import se3_inverse
 from lsq_calib.odometry import cached_lidar_poses
 from lsq_calib.proxy import ProxyConfig, build_proxy
 from lsq_calib.render import RenderConfig, render
+from lsq_calib.viz import depth_colours
 
 DEFAULT_ROOT = os.environ.get("LSQ_CALIB_KITTI_SAMPLE", str(Path(__file__).resolve().parents[2] / "shared" / "data"
                                                           / "kitti_raw_2011_09_26_0060"))
 
 
 def colourise_depth(depth: np.ndarray, valid: np.ndarray, max_depth: float = 40.0) -> np.ndarray:
-    """(H, W) metres -> (H, W, 3) BGR, turbo colour map (near red), black where not valid."""
-    scaled = np.clip(1.0 - depth / max_depth, 0.0, 1.0)
-    bgr = cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
+    """(H, W) metres -> (H, W, 3) BGR in the colours of the LiDAR overlays, black where not valid."""
+    bgr = depth_colours(depth.ravel(), max_depth)[:, ::-1].reshape(*depth.shape, 3).copy()
     bgr[~valid] = 0
     return bgr
 
