@@ -45,12 +45,15 @@ from .residuals import (
     FrameSamples,
     PhotometricResidual,
     ReprojectionResidual,
+    ExposureGaugeResidual,
+    PhotoConsistencyResidual,
     VSM_BETA,
     VSM_TAU,
     SparseDepthResidual,
     proxy_from_values,
     proxy_values,
 )
+from .residuals.photo_consistency import fitted_colors, select_observations
 from .sampling import (
     dense_inverse_depth_image,
     gradient_pixel_samples,
@@ -72,9 +75,18 @@ class CalibrationConfig:
     ----------
     pyramid_scales : image scales of the coarse-to-fine levels, relative to the dataset camera.
     max_rounds : geometry / appearance+extrinsic alternations per level.
-    tol_rotation_deg, tol_translation_m : a round whose extrinsic update is below both ends the level.
+    tol_rotation_deg, tol_translation_m : a round whose extrinsic update is below both ends the level
+        (at the finest level; divided by the scale at coarser ones).
     geometry_iterations, appearance_iterations, joint_iterations : LM iterations per stage.
     max_frames : frames that contribute residuals (evenly spread; all when the sequence is shorter).
+    photometric : ``"consistency"`` (default: the image at each observed Gaussian's projected centre
+        against its colour, :mod:`lsq_calib.residuals.photo_consistency`, observations re-selected
+        each round) or ``"rendered"`` (the rendered proxy colour at pixel samples,
+        :class:`~lsq_calib.residuals.PhotometricResidual`; on the synthetic default its colours
+        absorb the misalignment and it does not converge, kept for comparison).
+    consistency_gaussians, consistency_min_views, consistency_min_gradient : Gaussians drawn per
+        round (weighted by image gradient), frames each must be seen in, and the gradient
+        (intensity per pixel) below which a Gaussian carries no signal.
     photometric_pixels, depth_pixels, reprojection_pixels : samples per frame and level.
     reprojection_offsets : frame offsets ``s`` of the reprojection pairs ``(t, t+s)``.
     sigma_intensity : expected photometric noise, intensity units (images in [0, 1]).
@@ -92,23 +104,28 @@ class CalibrationConfig:
         the start of each level. Off by default: with it, the following appearance + extrinsic
         stage did not move the extrinsic at all (0.0002 deg from a 2 deg start), which shows the
         photometric term with free colours has a stationary point at the start.
-    appearance_solver : ``"cgnr"`` (matrix-free CG over extrinsic + appearance; measured 4x faster
-        on the synthetic default than ``"schur"``) or ``"schur"`` (Schur complement on the extrinsic,
-        sparse LU of the appearance block).
+    appearance_solver : ``"schur"`` (Schur complement on the extrinsic; the appearance block of the
+        consistency term is diagonal plus the exposures, an arrow matrix solved exactly) or
+        ``"cgnr"`` (matrix-free CG over extrinsic + appearance; 4x faster than Schur with the
+        rendered photometric term, whose colours are coupled).
     covariance_method : ``"sandwich"`` (frames and image tiles as independent groups) or ``"plain"``.
     covariance_tile_px : tile edge of the sandwich groups, pixels of the finest level.
     proxy, render : settings of the proxy construction and of the renderer.
     seed : pixel sampling seed.
     """
 
-    pyramid_scales: tuple[float, ...] = (0.25, 0.5)
-    max_rounds: int = 4
-    tol_rotation_deg: float = 0.005
-    tol_translation_m: float = 0.001
+    pyramid_scales: tuple[float, ...] = (0.25, 0.5, 1.0)
+    max_rounds: int = 3
+    tol_rotation_deg: float = 0.01
+    tol_translation_m: float = 0.002
     geometry_iterations: int = 3
-    appearance_iterations: int = 8
+    appearance_iterations: int = 30
     joint_iterations: int = 10
-    max_frames: int = 8
+    max_frames: int = 20
+    photometric: str = "consistency"
+    consistency_gaussians: int = 20000
+    consistency_min_views: int = 3
+    consistency_min_gradient: float = 0.02
     photometric_pixels: int = 3000
     depth_pixels: int = 2000
     reprojection_pixels: int = 1500
@@ -129,7 +146,7 @@ class CalibrationConfig:
     appearance_prefit_iterations: int = 0
     min_diagonal: float = 1.0
     geometry_initial_lambda: float = 10.0
-    appearance_solver: str = "cgnr"
+    appearance_solver: str = "schur"
     covariance_method: str = "sandwich"
     covariance_tile_px: int = 32
     proxy: ProxyConfig = field(default_factory=lambda: ProxyConfig(grayscale=True))
@@ -139,6 +156,10 @@ class CalibrationConfig:
     def __post_init__(self) -> None:
         if not self.pyramid_scales or min(self.pyramid_scales) <= 0 or max(self.pyramid_scales) > 1:
             raise ConfigError("pyramid_scales must be a non-empty tuple of scales in (0, 1]")
+        if self.photometric not in ("consistency", "rendered"):
+            raise ConfigError(f"photometric must be 'consistency' or 'rendered', got {self.photometric!r}")
+        if self.consistency_gaussians < 10 or self.consistency_min_views < 2:
+            raise ConfigError("consistency_gaussians >= 10 and consistency_min_views >= 2 are required")
         if self.appearance_solver not in ("cgnr", "schur"):
             raise ConfigError(f"appearance_solver must be 'cgnr' or 'schur', got {self.appearance_solver!r}")
         if self.covariance_method not in ("sandwich", "plain"):
@@ -374,16 +395,19 @@ def calibrate(
     last_terms: list[Term] = []
     converged = False
     t = time.perf_counter()
+    finest = max(config.pyramid_scales)
     for scale in config.pyramid_scales:
         problem = _Problem(sequence, T_world_lidar, frames, grays, scans, map_world, config, scale, rng)
         converged = False
-        # one set of image samples per level: a new draw each round let colours seen by few
-        # samples drift and made each round's first cost jump by an order of magnitude
-        image_terms = _image_terms(problem, proxy, config)
+        tol_r, tol_t = config.tol_rotation_deg * finest / scale, config.tol_translation_m * finest / scale
+        # one set of pixel samples per level for the rendered terms: a new draw each round let
+        # colours seen by few samples drift and made each round's first cost jump
+        level_terms = _level_image_terms(problem, proxy, config)
         if config.appearance_prefit_iterations > 0:
             # fit the appearance to this level's samples before the extrinsic may move
             say(f"appearance (scale {scale:g})")
             T_before = blocks[EXTRINSIC].value
+            image_terms, blocks = _round_image_terms(problem, proxy, blocks, level_terms, config)
             res = solve(image_terms, blocks, list(APPEARANCE_BLOCKS),
                         replace(_appearance_options(config), max_iterations=config.appearance_prefit_iterations,
                                 schur_block=None, keep_jacobian=False))
@@ -401,17 +425,18 @@ def calibrate(
                 blocks = dict(res.blocks)
                 stages.append(_record("geometry", scale, rnd, res, T_before, blocks[EXTRINSIC].value))
                 say(f"appearance + extrinsic (scale {scale:g}, round {rnd + 1})")
+                image_terms, blocks = _round_image_terms(problem, proxy, blocks, level_terms, config)
                 res = solve(image_terms, blocks, [EXTRINSIC, *APPEARANCE_BLOCKS], _appearance_options(config))
-                last_terms = image_terms
                 stage_name = "appearance+extrinsic"
             else:
                 say(f"joint (scale {scale:g}, round {rnd + 1})")
+                image_terms, blocks = _round_image_terms(problem, proxy, blocks, level_terms, config)
                 res = solve(depth_terms + image_terms, blocks, [EXTRINSIC, *APPEARANCE_BLOCKS, *GEOMETRY_BLOCKS],
                             SolverOptions(max_iterations=config.joint_iterations, linear_solver="cgnr",
                                           cg_rtol=1e-4, cg_maxiter=100, min_diagonal=config.min_diagonal,
                                           initial_lambda=config.geometry_initial_lambda))
-                last_terms = image_terms
                 stage_name = "joint"
+            last_terms = image_terms
             blocks = dict(res.blocks)
             last_appearance = res
             stages.append(_record(stage_name, scale, rnd, res, T_before, blocks[EXTRINSIC].value))
@@ -419,7 +444,7 @@ def calibrate(
                 err = calibration_error(blocks[EXTRINSIC].value, sequence.T_cam_lidar_gt)
                 log.info("error against the ground truth: E_r %.4f deg, E_t %.4f m", err.rotation_deg, err.translation_m)
             dr, dtr = _extrinsic_delta(T_before, blocks[EXTRINSIC].value)
-            if dr < config.tol_rotation_deg and dtr < config.tol_translation_m:
+            if dr < tol_r and dtr < tol_t:
                 converged = True
                 break
     timings["optimisation"] = time.perf_counter() - t
@@ -431,12 +456,12 @@ def calibrate(
         # matrix-free solves keep no information matrix: linearise the image terms once more,
         # geometry fixed, for the covariance of the extrinsic given the geometry
         last_appearance = solve(last_terms, blocks, [EXTRINSIC, *APPEARANCE_BLOCKS],
-                                SolverOptions(max_iterations=0, linear_solver="cg", keep_jacobian=True))
+                                SolverOptions(max_iterations=0, keep_jacobian=True))
     group_ids = _covariance_groups(last_terms, last_appearance, config)
     warnings: list[str] = []
     try:
         cov_est = block_covariance(last_appearance, EXTRINSIC, method=config.covariance_method,
-                                   variance="mad", group_ids=group_ids, linear_solver="cg")
+                                   variance="mad", group_ids=group_ids, linear_solver="auto")
         covariance, covariance_method = cov_est.cov, cov_est.method
         report: EigenReport | None = eigen_report(covariance)
         std = report.std
@@ -504,11 +529,14 @@ def _depth_terms(problem: _Problem, proxy: GaussianProxy, T_cam_lidar: np.ndarra
     return terms
 
 
-def _image_terms(problem: _Problem, proxy: GaussianProxy, config: CalibrationConfig) -> list[Term]:
+def _level_image_terms(problem: _Problem, proxy: GaussianProxy, config: CalibrationConfig) -> list[Term]:
+    """Terms whose pixel samples are drawn once per level: rendered photometric, reprojection."""
     w = 1.0 / config.sigma_intensity
-    terms = [Term(PhotometricResidual(proxy, problem.camera, problem.T_world_lidar, problem.photometric_samples(),
-                                      config.render),
-                  weight=w, loss=config.loss, f_scale=config.f_scale, name="photometric")]
+    terms = []
+    if config.photometric == "rendered":
+        terms.append(Term(PhotometricResidual(proxy, problem.camera, problem.T_world_lidar,
+                                              problem.photometric_samples(), config.render),
+                          weight=w, loss=config.loss, f_scale=config.f_scale, name="photometric"))
     if config.reprojection:
         pairs = problem.reprojection_pairs()
         if pairs:
@@ -518,6 +546,38 @@ def _image_terms(problem: _Problem, proxy: GaussianProxy, config: CalibrationCon
                               weight=w * np.sqrt(config.weight_reprojection), loss=config.loss,
                               f_scale=config.f_scale, name="reprojection"))
     return terms
+
+
+def _round_image_terms(problem: _Problem, proxy: GaussianProxy, blocks: dict[str, ParameterBlock],
+                       level_terms: list[Term], config: CalibrationConfig
+                       ) -> tuple[list[Term], dict[str, ParameterBlock]]:
+    """The image terms of one appearance + extrinsic stage, and the blocks to start it from.
+
+    With the consistency form the observations are selected again under the current extrinsic
+    and geometry, and the observed colours start at their least-squares values.
+    """
+    if config.photometric == "rendered":
+        return level_terms, blocks
+    values = {k: b.value for k, b in blocks.items()}
+    current = proxy_from_values(proxy, values)
+    T_cam_lidar = values[EXTRINSIC]
+    T_lidar_world = se3_inverse(problem.T_world_lidar)
+    frames = [int(t) for t in problem.frames]
+    obs = select_observations(current, problem.camera, {t: T_cam_lidar @ T_lidar_world[t] for t in frames},
+                              {t: problem.images[t] for t in frames}, config.consistency_gaussians, problem.rng,
+                              min_views=config.consistency_min_views, min_gradient=config.consistency_min_gradient,
+                              depth_margin=config.vsm_tau, render_config=config.render)
+    if obs.n_gaussians < 50:
+        raise DegenerateError(f"only {obs.n_gaussians} Gaussians are seen in {config.consistency_min_views} frames "
+                              "with image texture: too little overlap between the LiDAR map and the images")
+    block = PhotoConsistencyResidual(proxy, problem.camera, problem.T_world_lidar, obs, problem.images)
+    blocks = dict(blocks)
+    blocks["colors"] = ParameterBlock("colors", fitted_colors(block, values))
+    log.debug("photo-consistency: %d observations of %d Gaussians", len(obs), obs.n_gaussians)
+    w = 1.0 / config.sigma_intensity
+    terms = [Term(block, weight=w, loss=config.loss, f_scale=config.f_scale, name="photometric"),
+             Term(ExposureGaugeResidual(proxy, frames[0]), weight=1e3, name="exposure_gauge")]
+    return terms + level_terms, blocks
 
 
 def _covariance_groups(terms: list[Term], result: SolveResult, config: CalibrationConfig) -> np.ndarray:

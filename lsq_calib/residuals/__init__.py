@@ -14,6 +14,7 @@ from .base import (
     virtual_pose,
 )
 from .dense_depth import DenseDepthResidual
+from .photo_consistency import ExposureGaugeResidual, Observations, PhotoConsistencyResidual, select_observations
 from .photometric import PhotometricResidual
 from .reprojection import ReprojectionResidual
 from .sparse_depth import SparseDepthResidual
@@ -27,12 +28,16 @@ __all__ = [
     "VSM_BETA",
     "VSM_TAU",
     "DenseDepthResidual",
+    "ExposureGaugeResidual",
+    "Observations",
+    "PhotoConsistencyResidual",
     "FrameSamples",
     "PhotometricResidual",
     "ReprojectionResidual",
     "SparseDepthResidual",
     "proxy_from_values",
     "proxy_values",
+    "select_observations",
     "split_param_jacobian",
     "virtual_pose",
 ]
