@@ -1,4 +1,6 @@
 # A tiny synthetic scene for smoke tests and demos: python -m lsq_calib --config data/tiny_synthetic.yaml
+# (3 frames at quarter resolution; the calibration is cut to one round per level so that a whole
+# run with its pictures takes seconds: it shows the tool working, not its accuracy)
 synthetic:
   n_frames: 3
   image_scale: 0.25
@@ -6,3 +8,11 @@ synthetic:
   lidar_azimuth_step_deg: 0.6
 proxy:
   voxel_size: 0.3
+calibration:
+  pyramid_scales: [0.5, 1.0]
+  max_rounds: 1
+  geometry_iterations: 1
+  appearance_iterations: 5
+  max_frames: 3
+  consistency_min_views: 2
+  reprojection: false

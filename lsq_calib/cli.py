@@ -1,7 +1,11 @@
 """Command line: parse arguments, call the pipeline, map known errors to messages and exit codes.
 
+``lsq-calib [options]`` calibrates; ``lsq-calib eval [options]`` runs the evaluation harness
+(:func:`lsq_calib.eval.main`).
+
 Exit codes: 0 success, 1 other lsq_calib error, 2 bad input file/folder, 3 bad option or
-configuration, 4 degenerate data, 5 optimisation diverged, 130 interrupted.
+configuration, 4 degenerate data or a poorly constrained direction (result files written),
+5 optimisation diverged, 130 interrupted.
 """
 from __future__ import annotations
 
@@ -12,12 +16,14 @@ import warnings
 from pathlib import Path
 
 from . import __version__
-from .errors import LsqCalibError
+from .errors import DegenerateError, LsqCalibError
 from .initial import INIT_HELP
 
 EXIT_CODES_HELP = (
     "exit codes: 0 ok, 1 other error, 2 bad input file or folder, 3 bad option, "
-    "4 degenerate data, 5 diverged, 130 interrupted"
+    "4 degenerate data or a poorly constrained direction (the result files are written first), "
+    "5 diverged, 130 interrupted. "
+    "The evaluation harness: lsq-calib eval --help."
 )
 
 
@@ -61,22 +67,58 @@ def build_parser() -> argparse.ArgumentParser:
         "--config",
         type=Path,
         default=None,
-        help="YAML/JSON file with sections synthetic, odometry, proxy (fields of those settings)",
+        help="YAML/JSON file with sections calibration, proxy, render, odometry, synthetic (fields of "
+        "CalibrationConfig, ProxyConfig, RenderConfig, OdometryConfig, SyntheticConfig; "
+        "see data/tiny_synthetic.yaml)",
     )
-    p.add_argument("--seed", type=int, default=0, help="seed for random initial perturbations and pixel sampling")
+    from .pipeline import ABLATION_HELP
+
+    p.add_argument("--ablation", default=None, metavar="NAME[,NAME]", help=ABLATION_HELP)
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="seed of the random initial perturbation (--init perturb:DEG,M) and of the calibration's "
+        "pixel sampling (overrides calibration.seed of --config)",
+    )
     p.add_argument("--out", type=Path, default=None, help="result folder (default: outputs/<dataset>-<time>)")
     p.add_argument("--force", action="store_true", help="allow writing into an existing, non-empty result folder")
     p.add_argument("-v", "--verbose", action="count", default=0, help="show the log (-vv for debug)")
     return p
 
 
+def _run_eval(argv: list[str]) -> int:
+    """``lsq-calib eval ...``: the evaluation harness, imported only when asked for."""
+    import importlib
+
+    try:
+        eval_module = importlib.import_module("lsq_calib.eval")
+    except ModuleNotFoundError as exc:
+        if exc.name != "lsq_calib.eval":
+            raise
+        print("lsq-calib: error: the evaluation harness (lsq_calib.eval) is not installed in this version", file=sys.stderr)
+        return 1
+    return int(eval_module.main(argv))
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``lsq-calib`` and ``python -m lsq_calib``; returns the exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "eval":
+        return _run_eval(argv[1:])
     args = build_parser().parse_args(argv)
     # numba falls back from an old TBB to OpenMP and says so on every run: not the user's concern
     warnings.filterwarnings("ignore", message="The TBB threading layer requires")
     level = logging.WARNING if args.verbose == 0 else logging.INFO if args.verbose == 1 else logging.DEBUG
-    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr, force=True)
+    if args.verbose == 0:
+        # warnings of the library (poorly constrained directions, ...) reach the user via the
+        # summary and result.json; the log itself is for -v
+        logging.getLogger("lsq_calib").setLevel(logging.ERROR)
+    else:
+        logging.getLogger("lsq_calib").setLevel(level)
+    from dataclasses import replace
+
     from .datasets.synthetic import PRESETS
     from .pipeline import RunConfig, run
 
@@ -102,6 +144,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.config is not None:
             config = config.with_config_file(args.config)
+        config = config.with_ablation(args.ablation)
+        config = replace(config, calibration=replace(config.calibration, seed=args.seed))
         summary = run(config, show_progress=sys.stderr.isatty() or args.verbose > 0)
     except LsqCalibError as exc:
         print(f"lsq-calib: error: {exc}", file=sys.stderr)
@@ -110,4 +154,7 @@ def main(argv: list[str] | None = None) -> int:
         print("lsq-calib: interrupted", file=sys.stderr)
         return 130
     print(summary.table())
+    if summary.problem is not None:
+        print(f"lsq-calib: error: {summary.problem} (results written to {summary.out_dir})", file=sys.stderr)
+        return DegenerateError.exit_code
     return 0

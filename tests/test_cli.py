@@ -1,26 +1,55 @@
 """The command line called in-process on a tiny synthetic scene: exit codes, files, no overwrite."""
 from __future__ import annotations
 
+import contextlib
+import io
 import json
+import shlex
+import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+import lsq_calib.calibrate as calibrate_module
 from lsq_calib.cli import build_parser, main
+from lsq_calib.covariance import eigen_report
+from lsq_calib.datasets.io import read_image, read_key_value_file
+from lsq_calib.errors import DegenerateError, DivergedError
+from lsq_calib.geometry import se3_inverse
+from lsq_calib.pipeline import ABLATIONS, RunConfig, parse_ablation
+from lsq_calib.report import quaternion_xyzw_to_rotation, rpy_deg_to_rotation
 
 DATA = Path(__file__).resolve().parents[1] / "data"
+TINY = DATA / "tiny_synthetic.yaml"
+START = ["--config", str(TINY), "--init", "perturb:2,0.2", "--seed", "1"]
+FILES = {"result.json", "calib_kitti.txt", "ros2_static_transform.txt", "config.json", "run.json",
+         "poses_T_world_lidar.txt", "convergence.png", "proxy_render_000000.png", "cloud_coloured.ply"}
 
 
 @pytest.fixture(scope="module")
-def tiny_config() -> Path:
-    """The shipped 3-frame quarter-resolution synthetic scene."""
-    return DATA / "tiny_synthetic.yaml"
+def cache_env(tmp_path_factory: pytest.TempPathFactory) -> None:
+    mp = pytest.MonkeyPatch()
+    mp.setenv("LSQ_CALIB_CACHE", str(tmp_path_factory.getbasetemp() / "cache"))
+    yield
+    mp.undo()
 
 
 @pytest.fixture(autouse=True)
-def cache_dir(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv("LSQ_CALIB_CACHE", str(tmp_path_factory.getbasetemp() / "cache"))
+def _cache(cache_env: None) -> None:
+    pass
+
+
+@pytest.fixture(scope="module")
+def tiny_run(cache_env: None, tmp_path_factory: pytest.TempPathFactory) -> tuple[int, Path, str, str]:
+    """One CLI run on the tiny scene from a 2 deg / 0.2 m start: (exit code, folder, stdout, stderr)."""
+    out = tmp_path_factory.mktemp("tiny") / "run"
+    # capsys is function-scoped: capture by hand
+    stdout, stderr = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+        code = main(START + ["--out", str(out)])
+    return code, out, stdout.getvalue(), stderr.getvalue()
 
 
 def test_help_explains_options_with_units(capsys: pytest.CaptureFixture) -> None:
@@ -28,39 +57,209 @@ def test_help_explains_options_with_units(capsys: pytest.CaptureFixture) -> None
         build_parser().parse_args(["--help"])
     assert exc.value.code == 0
     text = capsys.readouterr().out
-    for word in ("--dataset", "--frames", "--init", "degrees", "metres", "exit codes"):
-        assert word in text
+    for word in ("--dataset", "--frames", "--init", "--ablation", "no-dense-depth", "degrees", "metres",
+                 "exit codes", "poorly constrained", "eval"):
+        assert word in text, word
 
 
-def test_run_on_tiny_synthetic_scene_writes_result_folder(tiny_config: Path, tmp_path: Path, capsys) -> None:
-    out = tmp_path / "run"
-    code = main(["--config", str(tiny_config), "--init", "perturb:2,0.2", "--seed", "1", "--out", str(out)])
-    assert code == 0, capsys.readouterr().err
+def test_run_writes_every_result_file(tiny_run) -> None:
+    code, out, stdout, stderr = tiny_run
+    assert code == 0, stderr
     names = {p.name for p in out.iterdir()}
-    assert {"config.json", "run.json", "poses_T_world_lidar.txt", "proxy_render_frame0.png"} <= names
-    assert sum(n.startswith("overlay_init_") for n in names) == 3  # three frames spread over the sequence
-    run = json.loads((out / "run.json").read_text())
-    assert run["error_init"]["E_r_deg"] == pytest.approx(2.0, abs=1e-6)
-    assert run["error_init"]["E_t_m"] == pytest.approx(0.2, abs=1e-9)
-    assert run["proxy"]["n_gaussians"] > 1000
+    assert FILES <= names, FILES - names
+    for tag in ("overlay_init_", "overlay_final_", "edges_"):
+        assert sum(n.startswith(tag) for n in names) == 3, tag  # three frames spread over the sequence
+    for name in names:
+        if name.endswith(".json"):
+            json.loads((out / name).read_text())  # strict JSON (no NaN)
+        if name.endswith(".png"):
+            assert read_image(out / name).ndim == 3
+    overlay = read_image(out / "overlay_final_000001.png")
+    assert overlay.shape == (94, 310, 3)
+    assert read_image(out / "edges_000001.png").shape[0] > 2 * 94  # before above after, with labels
+    assert read_image(out / "proxy_render_000000.png").shape[0] > 3 * 94  # image, colour, depth
     assert np.loadtxt(out / "poses_T_world_lidar.txt").shape == (3, 12)
+    import open3d as o3d
+
+    cloud = o3d.io.read_point_cloud(str(out / "cloud_coloured.ply"))
+    assert len(cloud.points) > 1000 and cloud.has_colors()
+    assert np.asarray(cloud.colors).std() > 0.02  # coloured from the images, not one grey
+    # the summary table
+    for words in ("T_cam_lidar", "T_lidar_cam", "1-sigma", "error vs ground truth", "E_r 2.000 ->", "converged", "time"):
+        assert words in stdout, words
+    assert "no --dataset given: running on the built-in synthetic street scene" in stderr
+    assert "Traceback" not in stderr
+
+
+def test_result_json_content(tiny_run) -> None:
+    _, out, _, _ = tiny_run
+    data = json.loads((out / "result.json").read_text())
+    for key in ("T_cam_lidar", "T_lidar_cam", "covariance", "eigen", "warnings", "pose_source", "stages",
+                "timings_s", "config", "errors_vs_ground_truth", "converged", "run"):
+        assert key in data, key
+    T = np.asarray(data["T_cam_lidar"]["matrix"])
+    T_inv = np.asarray(data["T_lidar_cam"]["matrix"])
+    np.testing.assert_allclose(T @ T_inv, np.eye(4), atol=1e-9)
+    for d in (data["T_cam_lidar"], data["T_lidar_cam"]):
+        M = np.asarray(d["matrix"])
+        rebuilt = np.eye(4)
+        rebuilt[:3, :3] = quaternion_xyzw_to_rotation(d["quaternion_xyzw"])
+        rebuilt[:3, 3] = d["translation_m"]
+        np.testing.assert_allclose(rebuilt, M, atol=1e-9)
+        rpy = [d["rpy_deg"][k] for k in ("roll", "pitch", "yaw")]
+        np.testing.assert_allclose(rpy_deg_to_rotation(rpy), M[:3, :3], atol=1e-9)
+    assert data["covariance"]["order"].startswith("rho_x, rho_y, rho_z [m], phi_x, phi_y, phi_z [rad]")
+    assert np.asarray(data["covariance"]["matrix"], dtype=float).shape == (6, 6)  # null -> nan
+    errors = data["errors_vs_ground_truth"]
+    assert errors["init"]["E_r_deg"] == pytest.approx(2.0, abs=1e-6)
+    assert errors["init"]["E_t_m"] == pytest.approx(0.2, abs=1e-9)
+    assert errors["final"]["E_r_deg"] >= 0
+    assert [s["stage"] for s in data["stages"]] == ["geometry", "appearance+extrinsic"] * 2  # 2 levels x 1 round
+    assert all(len(s["cost_history"]) == s["n_iterations"] + 1 or s["n_iterations"] == 0 or s["status"] != 0
+               for s in data["stages"])
+    assert "synthetic" in data["pose_source"]
+    # the effective config: the --config file's calibration and proxy sections, and --seed
+    cal = data["config"]
+    assert cal["pyramid_scales"] == [0.5, 1.0] and cal["max_rounds"] == 1 and cal["reprojection"] is False
+    assert cal["proxy"]["voxel_size"] == 0.3 and cal["proxy"]["grayscale"] is True and cal["seed"] == 1
+    run = data["run"]
+    assert run["init_source"].startswith("ground truth perturbed by 2 deg") and len(run["frame_ids"]) == 3
+    assert set(run["edge_alignment_px"]) == {"init", "final"}
     config = json.loads((out / "config.json").read_text())
-    assert config["synthetic"]["n_frames"] == 3 and config["proxy"]["voxel_size"] == 0.3
+    assert config["synthetic"]["n_frames"] == 3 and config["calibration"]["proxy"]["voxel_size"] == 0.3
+
+
+def test_kitti_line_and_ros_command_match_the_result(tiny_run) -> None:
+    _, out, _, _ = tiny_run
+    data = json.loads((out / "result.json").read_text())
+    T_cam_lidar = np.asarray(data["T_cam_lidar"]["matrix"])
+    tr = read_key_value_file(out / "calib_kitti.txt")["Tr"].reshape(3, 4)
+    np.testing.assert_allclose(tr, T_cam_lidar[:3, :], atol=1e-10)
+    words = shlex.split((out / "ros2_static_transform.txt").read_text())
+    assert words[:4] == ["ros2", "run", "tf2_ros", "static_transform_publisher"]
+    flags = dict(zip(words[4::2], words[5::2]))
+    assert flags["--frame-id"] == "lidar" and flags["--child-frame-id"] == "camera"
+    T_pub = np.eye(4)
+    T_pub[:3, :3] = quaternion_xyzw_to_rotation([float(flags[k]) for k in ("--qx", "--qy", "--qz", "--qw")])
+    T_pub[:3, 3] = [float(flags[k]) for k in ("--x", "--y", "--z")]
+    # tf publishes the child (camera) pose in the parent (lidar) frame: T_lidar_cam
+    np.testing.assert_allclose(T_pub, se3_inverse(T_cam_lidar), atol=1e-9)
+    np.testing.assert_allclose(T_pub @ T_cam_lidar, np.eye(4), atol=1e-9)
+
+
+def test_ablation_names_map_to_the_config() -> None:
+    assert parse_ablation("no-decoupling, no-soft-mask") == {"gradient_decoupling": False, "soft_mask": False}
+    config = RunConfig().with_ablation(",".join(ABLATIONS))
+    cal = config.calibration
+    assert not (cal.gradient_decoupling or cal.dense_depth or cal.soft_mask or cal.reprojection)
+    assert RunConfig().with_ablation(None) == RunConfig()
+    assert RunConfig().with_ablation("no-dense-depth").calibration.soft_mask is True
+
+
+class _Stop(Exception):
+    pass
+
+
+def _stub_calibrate(monkeypatch: pytest.MonkeyPatch, exc: Exception) -> list:
+    seen = []
+
+    def fake(sequence, config, T_init, progress=None):
+        seen.append(config)
+        raise exc
+
+    monkeypatch.setattr(calibrate_module, "calibrate", fake)
+    return seen
+
+
+def test_ablation_option_reaches_calibrate_and_degenerate_exits_4(tmp_path: Path, monkeypatch, capsys) -> None:
+    seen = _stub_calibrate(monkeypatch, DegenerateError("only 12 Gaussians are seen in 2 frames"))
+    code = main(START + ["--ablation", "no-dense-depth,no-reprojection", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert code == 4
+    assert seen[0].dense_depth is False and seen[0].reprojection is False and seen[0].gradient_decoupling is True
+    assert seen[0].max_rounds == 1  # the --config file's calibration section still applies
+    lines = [l for l in err.strip().splitlines() if not l.startswith("lsq-calib: no --dataset")]
+    assert lines == ["lsq-calib: error: only 12 Gaussians are seen in 2 frames"]
+    assert "only 12 Gaussians" in json.loads((tmp_path / "o" / "run.json").read_text())["error"]
+    # -v shows the log
+    code = main(START + ["-v", "--out", str(tmp_path / "o2")])
+    err = capsys.readouterr().err
+    assert code == 4 and "INFO lsq_calib.pipeline" in err
+
+
+def test_unknown_ablation_is_a_bad_option(tmp_path: Path, capsys) -> None:
+    assert main(START + ["--ablation", "no-magic", "--out", str(tmp_path / "o")]) == 3
+    err = capsys.readouterr().err
+    assert "no-magic" in err and "no-soft-mask" in err and not (tmp_path / "o").exists()
+
+
+def test_diverged_exits_5(tmp_path: Path, monkeypatch, capsys) -> None:
+    _stub_calibrate(monkeypatch, DivergedError("the appearance stage produced non-finite values"))
+    assert main(START + ["--out", str(tmp_path / "o")]) == 5
+    err = capsys.readouterr().err
+    assert "lsq-calib: error: the appearance stage produced non-finite values" in err and "Traceback" not in err
+
+
+def test_poorly_constrained_direction_writes_files_then_exits_4(tmp_path: Path, monkeypatch, capsys) -> None:
+    real = calibrate_module.calibrate
+
+    def flagged(sequence, config, T_init, progress=None):
+        result = real(sequence, config, T_init, progress)
+        cov = np.diag([1e-6, 1e-6, 0.04, 1e-8, 1e-8, 1e-8])  # rho_z: 20 cm
+        report = eigen_report(cov)
+        return replace(result, covariance=cov, eigen=report, warnings=result.warnings + report.warnings,
+                       std_translation_m=report.std[:3], std_rotation_deg=report.std[3:])
+
+    monkeypatch.setattr(calibrate_module, "calibrate", flagged)
+    out = tmp_path / "o"
+    code = main(START + ["--out", str(out)])
     captured = capsys.readouterr()
-    assert "initial error" in captured.out and "calibration solver" in captured.out
-    assert "no --dataset given: running on the built-in synthetic street scene" in captured.err
+    assert code == 4
+    names = {p.name for p in out.iterdir()}
+    assert FILES <= names
+    message = [l for l in captured.err.splitlines() if l.startswith("lsq-calib: error")]
+    assert len(message) == 1 and "rho_z" in message[0] and str(out) in message[0]
+    data = json.loads((out / "result.json").read_text())
+    assert data["covariance"]["std_translation_m"]["z"] == pytest.approx(0.2)
+    assert data["eigen"]["poorly_constrained"] == [0]
+    assert json.loads((out / "run.json").read_text())["poorly_constrained"] is not None
+    assert "T_cam_lidar" in captured.out  # the summary is printed before the message
 
 
-def test_existing_result_folder_is_not_overwritten(tiny_config: Path, tmp_path: Path, capsys) -> None:
+def test_existing_result_folder_is_not_overwritten(tmp_path: Path, capsys) -> None:
     out = tmp_path / "run"
     out.mkdir()
     keep = out / "mine.txt"
     keep.write_text("precious")
-    code = main(["--config", str(tiny_config), "--out", str(out)])
+    code = main(["--config", str(TINY), "--out", str(out)])
     err = capsys.readouterr().err
     assert code == 2
     assert "result folder exists and is not empty" in err and "--force" in err
     assert [p.name for p in out.iterdir()] == ["mine.txt"] and keep.read_text() == "precious"
+
+
+def test_force_writes_into_an_existing_folder(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "mine.txt").write_text("precious")
+    (out / "result.json").write_text("old")
+    assert main(START + ["--out", str(out), "--force"]) == 0, capsys.readouterr().err
+    assert FILES <= {p.name for p in out.iterdir()}
+    assert (out / "mine.txt").read_text() == "precious"
+    assert "T_cam_lidar" in json.loads((out / "result.json").read_text())
+
+
+def test_eval_subcommand_dispatches(monkeypatch, capsys) -> None:
+    calls = []
+    fake = type(sys)("lsq_calib.eval")
+    fake.main = lambda argv: calls.append(argv) or 7
+    monkeypatch.setitem(sys.modules, "lsq_calib.eval", fake)
+    assert main(["eval", "--dataset", "synthetic", "-K", "2"]) == 7
+    assert calls == [["--dataset", "synthetic", "-K", "2"]]
+    monkeypatch.setitem(sys.modules, "lsq_calib.eval", None)  # as if the module were missing
+    assert main(["eval", "--help"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "lsq_calib.eval" in err
 
 
 def test_missing_kitti_root_is_one_line_error(tmp_path: Path, capsys) -> None:
@@ -80,8 +279,8 @@ def test_missing_kitti_root_is_one_line_error(tmp_path: Path, capsys) -> None:
         (["--dataset", "folder"], 3, ["needs path"]),
     ],
 )
-def test_bad_options_give_message_and_exit_code(argv, code, words, tiny_config: Path, tmp_path: Path, capsys) -> None:
-    dataset = [] if "--dataset" in argv else ["--config", str(tiny_config)]
+def test_bad_options_give_message_and_exit_code(argv, code, words, tmp_path: Path, capsys) -> None:
+    dataset = [] if "--dataset" in argv else ["--config", str(TINY)]
     got = main(argv + dataset + ["--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
     assert got == code, err
@@ -95,6 +294,9 @@ def test_bad_config_file_names_the_file(tmp_path: Path, capsys) -> None:
     bad.write_text("synthetic:\n  n_framez: 3\n")
     assert main(["--config", str(bad), "--out", str(tmp_path / "o")]) == 3
     assert "n_framez" in capsys.readouterr().err
+    bad.write_text("calibration:\n  max_roundz: 3\n")
+    assert main(["--config", str(bad), "--out", str(tmp_path / "o")]) == 3
+    assert "max_roundz" in capsys.readouterr().err
     bad.write_text("nonsense_section: {}\n")
     assert main(["--config", str(bad), "--out", str(tmp_path / "o")]) == 2
     assert "bad.yaml" in capsys.readouterr().err
