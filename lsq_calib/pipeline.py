@@ -253,25 +253,22 @@ def expected_stage_count(config: CalibrationConfig) -> int:
     return 1 + len(config.pyramid_scales) * (prefit + config.max_rounds * per_round)
 
 
-def _stage_progress(show: bool, config: CalibrationConfig) -> tuple[Callable[[str], None], Callable[[], None]]:
-    """A progress callback for :func:`calibrate`: a tqdm bar over the stages (or log lines) and its closer."""
+def _stage_progress(show: bool, total: int, desc: str) -> tuple[Callable[[str], None], Callable[[], None]]:
+    """A callback taking one text per step: a tqdm bar over ``total`` steps (or log lines), and its closer."""
     if not show:
-        return (lambda text: log.info("calibration: %s", text)), (lambda: None)
+        return (lambda text: log.info("%s: %s", desc, text)), (lambda: None)
     from tqdm import tqdm
 
-    bar = tqdm(total=expected_stage_count(config), desc="calibration", unit="stage", leave=False)
+    bar = tqdm(total=total, desc=desc, unit="step", leave=False)
     started = [False]
 
     def say(text: str) -> None:
         if started[0]:
-            bar.update(1)  # the previous stage is done
+            bar.update(1)  # the previous step is done
         started[0] = True
         bar.set_postfix_str(text)
 
-    def close() -> None:
-        bar.close()
-
-    return say, close
+    return say, bar.close
 
 
 def poorly_constrained_message(result: CalibrationResult) -> str | None:
@@ -433,7 +430,7 @@ def run(config: RunConfig, show_progress: bool = False) -> RunSummary:
     }
 
     t = time.perf_counter()
-    say, close = _stage_progress(show_progress, config.calibration)
+    say, close = _stage_progress(show_progress, expected_stage_count(config.calibration), "calibration")
     try:
         result = calibrate(sequence, config.calibration, T_init, say)
     except LsqCalibError as exc:
@@ -447,17 +444,28 @@ def run(config: RunConfig, show_progress: bool = False) -> RunSummary:
 
     t = time.perf_counter()
     frames = _evenly_spread(len(sequence), config.overlay_frames)
-    pictures = [p.name for p in write_overlays(sequence, T_init, out_dir, "init", frames)]
-    pictures += [p.name for p in write_overlays(sequence, result.T_cam_lidar, out_dir, "final", frames)]
-    edge_paths, edge_scores = write_edge_views(sequence, T_init, result.T_cam_lidar, out_dir, frames, config.edge_window)
-    pictures += [p.name for p in edge_paths]
-    pictures.append(write_proxy_render(result, sequence, out_dir).name)
-    from .viz import convergence_plot, save_png
+    say, close = _stage_progress(show_progress, 6, "pictures")
+    try:
+        say("overlays")
+        pictures = [p.name for p in write_overlays(sequence, T_init, out_dir, "init", frames)]
+        pictures += [p.name for p in write_overlays(sequence, result.T_cam_lidar, out_dir, "final", frames)]
+        say("edge views")
+        edge_paths, edge_scores = write_edge_views(sequence, T_init, result.T_cam_lidar, out_dir, frames,
+                                                   config.edge_window)
+        pictures += [p.name for p in edge_paths]
+        say("proxy render")
+        pictures.append(write_proxy_render(result, sequence, out_dir).name)
+        say("convergence plot")
+        from .viz import convergence_plot, save_png
 
-    pictures.append(save_png(out_dir / "convergence.png", convergence_plot(list(result.stages))).name)
-    cloud_path, cloud_stats = write_coloured_cloud(sequence, result.T_cam_lidar, out_dir, config.ply_frames,
-                                                   config.ply_voxel_size)
-    pictures.append(cloud_path.name)
+        pictures.append(save_png(out_dir / "convergence.png", convergence_plot(list(result.stages))).name)
+        say("coloured point cloud")
+        cloud_path, cloud_stats = write_coloured_cloud(sequence, result.T_cam_lidar, out_dir, config.ply_frames,
+                                                       config.ply_voxel_size)
+        pictures.append(cloud_path.name)
+        say("done")
+    finally:
+        close()
     timings["pictures"] = time.perf_counter() - t
 
     # phases in order, the calibration split into its own phases

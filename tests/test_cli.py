@@ -300,3 +300,17 @@ def test_bad_config_file_names_the_file(tmp_path: Path, capsys) -> None:
     bad.write_text("nonsense_section: {}\n")
     assert main(["--config", str(bad), "--out", str(tmp_path / "o")]) == 2
     assert "bad.yaml" in capsys.readouterr().err
+
+
+def test_config_file_sections_reach_the_calibration_config(tmp_path: Path) -> None:
+    path = tmp_path / "c.yaml"
+    path.write_text("calibration:\n  max_frames: 4\n  proxy:\n    neighbours: 8\n"
+                    "proxy:\n  voxel_size: 0.2\nrender:\n  footprint_sigma: 3.0\nodometry: {}\n")
+    config = RunConfig().with_config_file(path)
+    cal = config.calibration
+    assert cal.max_frames == 4 and cal.proxy.neighbours == 8 and cal.proxy.voxel_size == 0.2
+    assert cal.proxy.grayscale is True  # the calibration's own proxy default is kept
+    assert cal.render.footprint_sigma == 3.0
+    path.write_text("render:\n  footprint_sigmaa: 3.0\n")
+    with pytest.raises(Exception, match="footprint_sigmaa"):
+        RunConfig().with_config_file(path)
