@@ -27,6 +27,16 @@ EXIT_CODES_HELP = (
 )
 
 
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows defaults, except where the help text already says it or there is none to show."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "default" in text or action.default in (None, False, 0, argparse.SUPPRESS):
+            return text
+        return super()._get_help_string(action)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="lsq-calib",
@@ -35,7 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
             "Without --dataset it runs on the embedded synthetic street scene."
         ),
         epilog=EXIT_CODES_HELP,
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_HelpFormatter,
     )
     p.add_argument("--version", action="version", version=f"lsq_calib {__version__}")
     p.add_argument(
@@ -79,7 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=0,
         help="seed of the random initial perturbation (--init perturb:DEG,M) and of the calibration's "
-        "pixel sampling (overrides calibration.seed of --config)",
+        "pixel sampling (overrides calibration.seed of --config; default 0)",
     )
     p.add_argument("--out", type=Path, default=None, help="result folder (default: outputs/<dataset>-<time>)")
     p.add_argument("--force", action="store_true", help="allow writing into an existing, non-empty result folder")

@@ -82,7 +82,11 @@ class RunConfig:
     overlay_frames : frames of the before/after overlays and edge views (evenly spread).
     ply_frames : views that colour the point cloud (evenly spread).
     ply_voxel_size : voxel of the coloured point cloud, m.
-    edge_window : the LiDAR depth edges of frame t use the scans of frames t - w .. t + w.
+    edge_window : the LiDAR depth edges of frame t use the scans of frames t - w .. t + w (0: its
+        own scan; on the real KITTI sample more frames added ghosts of moving vehicles and raised
+        the edge distance from 2.8 to 4.2 px).
+    edge_fill_px : radius of the hole closing of the LiDAR depth images (KITTI's rings are about
+        5 px apart at full resolution).
     """
 
     dataset: str = "synthetic"
@@ -101,7 +105,8 @@ class RunConfig:
     overlay_frames: int = 3
     ply_frames: int = 10
     ply_voxel_size: float = 0.05
-    edge_window: int = 2
+    edge_window: int = 0
+    edge_fill_px: int = 3
 
     def with_config_file(self, path: Path) -> "RunConfig":
         """This config with the sections of a ``--config`` file applied (see :mod:`.config_file`).
@@ -308,7 +313,7 @@ def write_overlays(sequence: Sequence, T_cam_lidar: np.ndarray, out_dir: Path, t
 
 
 def write_edge_views(sequence: Sequence, T_init: np.ndarray, T_final: np.ndarray, out_dir: Path, frames: list[int],
-                     window: int) -> tuple[list[Path], dict[str, float]]:
+                     window: int = 0, fill_px: int = 3) -> tuple[list[Path], dict[str, float]]:
     """Image edges against LiDAR depth edges, initial extrinsic above, calibrated below.
 
     Returns the PNG paths and the mean edge distance (px) over the frames for ``"init"`` and ``"final"``.
@@ -326,7 +331,7 @@ def write_edge_views(sequence: Sequence, T_init: np.ndarray, T_final: np.ndarray
         img_edges = image_edges(image)
         panels, labels = [], []
         for tag, T in (("init", T_init), ("final", T_final)):
-            depth = zbuffer_depth_image(sequence.camera, _T_cam_world(T, sequence.T_world_lidar[i]), map_world)
+            depth = zbuffer_depth_image(sequence.camera, _T_cam_world(T, sequence.T_world_lidar[i]), map_world, fill_px)
             lidar_edges = depth_discontinuities(depth)
             score = edge_alignment_px(img_edges, lidar_edges)
             scores[tag].append(score)
@@ -451,7 +456,7 @@ def run(config: RunConfig, show_progress: bool = False) -> RunSummary:
         pictures += [p.name for p in write_overlays(sequence, result.T_cam_lidar, out_dir, "final", frames)]
         say("edge views")
         edge_paths, edge_scores = write_edge_views(sequence, T_init, result.T_cam_lidar, out_dir, frames,
-                                                   config.edge_window)
+                                                   config.edge_window, config.edge_fill_px)
         pictures += [p.name for p in edge_paths]
         say("proxy render")
         pictures.append(write_proxy_render(result, sequence, out_dir).name)
