@@ -64,7 +64,14 @@ def test_help_explains_options_with_units(capsys: pytest.CaptureFixture) -> None
 
 def test_run_writes_every_result_file(tiny_run) -> None:
     code, out, stdout, stderr = tiny_run
-    assert code == 0, stderr
+    # 3 frames, one round per level: whether the covariance flags a direction depends on the solver;
+    # the exit code must say which (0, or 4 with a one-line message after the files are written)
+    flagged = json.loads((out / "run.json").read_text())["poorly_constrained"]
+    messages = [l for l in stderr.splitlines() if l.startswith("lsq-calib: error")]
+    if flagged:
+        assert code == 4 and len(messages) == 1 and flagged in messages[0], stderr
+    else:
+        assert code == 0 and not messages, stderr
     names = {p.name for p in out.iterdir()}
     assert FILES <= names, FILES - names
     for tag in ("overlay_init_", "overlay_final_", "edges_"):
@@ -115,8 +122,8 @@ def test_result_json_content(tiny_run) -> None:
     assert errors["init"]["E_t_m"] == pytest.approx(0.2, abs=1e-9)
     assert errors["final"]["E_r_deg"] >= 0
     assert [s["stage"] for s in data["stages"]] == ["geometry", "appearance+extrinsic"] * 2  # 2 levels x 1 round
-    assert all(len(s["cost_history"]) == s["n_iterations"] + 1 or s["n_iterations"] == 0 or s["status"] != 0
-               for s in data["stages"])
+    for s in data["stages"]:
+        assert s["cost_history"][0] == pytest.approx(s["initial_cost"]) and s["cost_history"][-1] == pytest.approx(s["final_cost"])
     assert "synthetic" in data["pose_source"]
     # the effective config: the --config file's calibration and proxy sections, and --seed
     cal = data["config"]
@@ -238,7 +245,18 @@ def test_existing_result_folder_is_not_overwritten(tmp_path: Path, capsys) -> No
     assert [p.name for p in out.iterdir()] == ["mine.txt"] and keep.read_text() == "precious"
 
 
-def test_force_writes_into_an_existing_folder(tmp_path: Path, capsys) -> None:
+def test_force_writes_into_an_existing_folder_and_a_clean_result_exits_0(tmp_path: Path, monkeypatch, capsys) -> None:
+    real = calibrate_module.calibrate
+
+    def well_constrained(sequence, config, T_init, progress=None):
+        result = real(sequence, config, T_init, progress)
+        cov = np.diag([1e-6, 1e-6, 1e-6, 1e-8, 1e-8, 1e-8])  # 1 mm, 0.006 deg
+        report = eigen_report(cov)
+        return replace(result, covariance=cov, eigen=report, std_translation_m=report.std[:3],
+                       std_rotation_deg=report.std[3:],
+                       warnings=tuple(w for w in result.warnings if w not in (result.eigen.warnings if result.eigen else ())))
+
+    monkeypatch.setattr(calibrate_module, "calibrate", well_constrained)
     out = tmp_path / "run"
     out.mkdir()
     (out / "mine.txt").write_text("precious")
