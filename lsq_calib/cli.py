@@ -10,6 +10,7 @@ configuration, 4 degenerate data or a poorly constrained direction (result files
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import sys
 import warnings
@@ -156,7 +157,14 @@ def main(argv: list[str] | None = None) -> int:
             config = config.with_config_file(args.config)
         config = config.with_ablation(args.ablation)
         config = replace(config, calibration=replace(config.calibration, seed=args.seed))
-        summary = run(config, show_progress=sys.stderr.isatty() or args.verbose > 0)
+        show_progress = sys.stderr.isatty() or args.verbose > 0
+        redirect: contextlib.AbstractContextManager = contextlib.nullcontext()
+        if show_progress and args.verbose > 0:
+            from tqdm.contrib.logging import logging_redirect_tqdm
+
+            redirect = logging_redirect_tqdm()  # log lines above the progress bars, not through them
+        with redirect:
+            summary = run(config, show_progress=show_progress)
     except LsqCalibError as exc:
         print(f"lsq-calib: error: {exc}", file=sys.stderr)
         return exc.exit_code
