@@ -209,10 +209,16 @@ def transform_points(
 
 
 def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
-    """Geodesic angle of a rotation, degrees, in [0, 180]; (..., 3, 3) -> (...)."""
+    """Geodesic angle of a rotation, degrees, in [0, 180]; (..., 3, 3) -> (...).
+
+    ``atan2(|axis|, cos)`` with ``axis`` from the skew part: accurate near 0 deg, where
+    ``arccos(trace)`` loses digits (a rotation off orthonormal by 5e-8 read as 0.012 deg).
+    """
     R = np.asarray(R, dtype=float)
     cos = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
-    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    axis = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], axis=-1)
+    sin = 0.5 * np.linalg.norm(axis, axis=-1)
+    return np.degrees(np.arctan2(sin, cos))
 
 
 def is_rigid(T: np.ndarray, atol: float = 1e-6) -> bool:
