@@ -241,9 +241,10 @@ def sandwich_covariance(
         raise DegenerateError("the sandwich estimator needs at least two independent groups")
     cov = U.T @ U
     if small_sample:
-        if m <= n:
-            raise DegenerateError(f"{m} residuals cannot support a small-sample correction with {n} parameters")
-        cov *= G / (G - 1) * (m - 1) / (m - n)
+        n_observed = k_idx.size + o_idx.size  # parameters no residual touches take no degree of freedom
+        if m <= n_observed:
+            raise DegenerateError(f"{m} residuals cannot support a small-sample correction with {n_observed} parameters")
+        cov *= G / (G - 1) * (m - 1) / (m - n_observed)
     if G < 10 * k_idx.size:
         logger.warning("sandwich covariance from only %d groups for %d parameters is noisy", G, k_idx.size)
     return 0.5 * (cov + cov.T)
