@@ -438,8 +438,11 @@ def _nan3() -> tuple[float, float, float]:
 
 
 def run_once(sequence: Sequence, spec: DatasetSpec, ablation: str, start: Start, calibration: CalibrationConfig,
-             config: EvalConfig) -> RunRecord:
-    """Calibrate ``sequence`` from ``start``; a :class:`LsqCalibError` becomes a failed record."""
+             config: EvalConfig, pose_error: str | None = None) -> RunRecord:
+    """Calibrate ``sequence`` from ``start``; a :class:`LsqCalibError` becomes a failed record.
+
+    With ``pose_error`` (the dataset's LiDAR odometry failed) nothing is run and the record says so.
+    """
     T_gt = np.asarray(sequence.T_cam_lidar_gt, float)
     init = calibration_error(start.T_cam_lidar, T_gt)
     dataset = spec.label
@@ -449,17 +452,22 @@ def run_once(sequence: Sequence, spec: DatasetSpec, ablation: str, start: Start,
                   perturbation_deg=start.perturbation_deg, perturbation_m=start.perturbation_m,
                   calibration_seed=calibration.seed, E_r_init_deg=init.rotation_deg, E_t_init_m=init.translation_m,
                   T_cam_lidar_init=tuple(float(v) for v in np.ravel(start.T_cam_lidar)))
+
+    def failed(error: str, wall_time_s: float) -> RunRecord:
+        return RunRecord(**common, status="failed", error=error.splitlines()[0] if error else "failed",
+                         E_r_deg=math.nan, E_t_m=math.nan, rotation_axes_deg=_nan3(), translation_axes_m=_nan3(),
+                         std_translation_m=_nan3(), std_rotation_deg=_nan3(), within_2sigma=(None,) * 6,
+                         converged=False, success=False, wall_time_s=wall_time_s, peak_rss_mib=peak_rss_mib(),
+                         n_gaussians=0, warnings=(), T_cam_lidar=(math.nan,) * 16)
+
+    if pose_error is not None:
+        return failed(pose_error, 0.0)
     t0 = time.perf_counter()
     try:
         result: CalibrationResult = calibrate(sequence, calibration, T_cam_lidar_init=start.T_cam_lidar)
     except LsqCalibError as exc:
-        wall = time.perf_counter() - t0
         log.warning("%s / %s / %s failed: %s: %s", dataset, ablation, start.label, type(exc).__name__, exc)
-        return RunRecord(**common, status="failed", error=f"{type(exc).__name__}: {exc}".splitlines()[0],
-                         E_r_deg=math.nan, E_t_m=math.nan, rotation_axes_deg=_nan3(), translation_axes_m=_nan3(),
-                         std_translation_m=_nan3(), std_rotation_deg=_nan3(), within_2sigma=(None,) * 6,
-                         converged=False, success=False, wall_time_s=wall, peak_rss_mib=peak_rss_mib(),
-                         n_gaussians=0, warnings=(), T_cam_lidar=(math.nan,) * 16)
+        return failed(f"{type(exc).__name__}: {exc}", time.perf_counter() - t0)
     wall = time.perf_counter() - t0
     err = calibration_error(result.T_cam_lidar, T_gt)
     std_t = tuple(float(v) for v in result.std_translation_m)
@@ -506,13 +514,17 @@ def open_eval_dataset(spec: DatasetSpec, config: EvalConfig) -> Sequence:
     return sequence
 
 
-def with_eval_poses(sequence: Sequence, config: EvalConfig, odometry_dir: Path) -> Sequence:
+def odometry_cache_path(out_dir: Path, spec: DatasetSpec) -> Path:
+    """``OUT/odometry/<dataset label>.npz`` (labels are unique within an evaluation)."""
+    return out_dir / "odometry" / (re.sub(r"[^A-Za-z0-9_.-]+", "_", spec.label) + ".npz")
+
+
+def with_eval_poses(sequence: Sequence, config: EvalConfig, cache: Path) -> Sequence:
     """The sequence with LiDAR poses: its own (``poses="auto"``) or LiDAR odometry, cached in
-    ``odometry_dir`` under the sequence name."""
+    ``cache`` (reused when it matches the scans and the odometry config)."""
     if sequence.has_poses and config.poses == "auto":
         return sequence
-    odometry_dir.mkdir(parents=True, exist_ok=True)
-    cache = odometry_dir / (re.sub(r"[^A-Za-z0-9_.-]+", "_", sequence.name) + ".npz")
+    cache.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     odo = cached_lidar_poses(sequence, cache, config.odometry)
     log.info("%s: LiDAR odometry %.1f s (cache %s)", sequence.name, time.perf_counter() - t0, cache)
@@ -541,6 +553,9 @@ def run_eval(config: EvalConfig, progress: ProgressCallback | None = None) -> li
     InputError : a dataset cannot be read, or the result folder exists and is not empty
         (without ``force``).
     ConfigError : a bad spec or a dataset without ground truth.
+
+    A run whose calibration raises :class:`LsqCalibError`, or every run of a dataset whose LiDAR
+    odometry fails, is recorded as failed (``status``, ``error``) and the loop goes on.
     """
     from .pipeline import prepare_out_dir, write_json
 
@@ -554,15 +569,20 @@ def run_eval(config: EvalConfig, progress: ProgressCallback | None = None) -> li
     records: list[RunRecord] = []
     try:
         for spec, sequence in zip(specs, sequences):
+            pose_error = None
             if not sequence.has_poses or config.poses == "odometry":
-                say(f"{spec.text}: estimating LiDAR poses (odometry, cached in {out_dir / 'odometry'})")
-            sequence = with_eval_poses(sequence, config, out_dir / "odometry")
+                say(f"{spec.label}: estimating LiDAR poses (odometry, cached in {out_dir / 'odometry'})")
+                try:
+                    sequence = with_eval_poses(sequence, config, odometry_cache_path(out_dir, spec))
+                except LsqCalibError as exc:  # the other datasets still run
+                    pose_error = f"LiDAR odometry failed: {type(exc).__name__}: {exc}"
+                    say(f"{spec.label}: {pose_error}; its runs are recorded as failed")
             starts = initial_extrinsics(config, sequence.T_cam_lidar_gt)
             for ablation in config.ablations:
                 base = config.ablation_config(ablation)
                 for start in starts:
                     calibration = replace(base, seed=base.seed + start.index)
-                    record = run_once(sequence, spec, ablation, start, calibration, config)
+                    record = run_once(sequence, spec, ablation, start, calibration, config, pose_error)
                     records.append(record)
                     write_results_csv(records, out_dir / "results.csv")
                     say(f"[{len(records)}/{total}] {progress_line(record)}")

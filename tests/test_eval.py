@@ -22,7 +22,8 @@ from lsq_calib.metrics import axis_aligned_extrinsic, calibration_error, sample_
 
 TINY = Path(__file__).resolve().parents[1] / "data" / "tiny_synthetic.yaml"
 SECTIONS = read_config_file(TINY)
-FAST_FIELDS = dict(pyramid_scales=(0.5, 1.0), max_rounds=1, geometry_iterations=1, appearance_iterations=5,
+# one pyramid level: at scale 0.5 of the 310 x 94 tiny images too few Gaussians carry texture
+FAST_FIELDS = dict(pyramid_scales=(1.0,), max_rounds=1, geometry_iterations=1, appearance_iterations=5,
                    max_frames=3, consistency_min_views=2, reprojection=False)
 FAST = CalibrationConfig(**FAST_FIELDS, proxy=apply_overrides(CalibrationConfig().proxy, SECTIONS["proxy"], "proxy"))
 ABLATIONS = ("full", "no-dense-depth")
@@ -111,6 +112,7 @@ def test_recorded_errors_are_those_of_the_recorded_estimates(evaluated) -> None:
 
 def _expected(rows: list[dict[str, str]]) -> dict[str, float]:
     ok = [r for r in rows if r["status"] == "ok"]
+    within = [int(r["within_2sigma_all"]) for r in ok if r["within_2sigma_all"] != ""]
     e_r, e_t = np.array([num(r["E_r_deg"]) for r in ok]), np.array([num(r["E_t_m"]) for r in ok])
     return {
         "n_runs": len(rows), "n_ok": len(ok),
@@ -121,6 +123,7 @@ def _expected(rows: list[dict[str, str]]) -> dict[str, float]:
         "time_median_s": np.median([num(r["wall_time_s"]) for r in ok]),
         "converged_fraction": np.mean([int(r["converged"]) for r in rows]),
         "success_fraction": np.mean([int(r["success"]) for r in rows]),
+        "n_with_sigma": len(within), "within_2sigma_fraction": np.mean(within) if within else np.nan,
     }
 
 
@@ -174,12 +177,33 @@ def test_a_failing_run_is_recorded_not_fatal(tmp_path: Path, monkeypatch: pytest
     assert float(average["converged_fraction"]) == records[1].converged / 2
 
 
+def test_lidar_odometry_poses_are_cached_and_recorded(tmp_path: Path) -> None:
+    config = tiny_config(tmp_path / "out", n_starts=1, axis_aligned=False, ablations=("full",), poses="odometry")
+    (record,) = E.run_eval(config)
+    assert record.ok and record.pose_source == E.ODOMETRY_POSE_SOURCE
+    assert (tmp_path / "out" / "odometry" / "synthetic_default.npz").is_file()
+    assert E.ODOMETRY_POSE_SOURCE in (tmp_path / "out" / "summary.md").read_text()
+
+
+def test_failed_odometry_fails_the_runs_of_its_dataset_only(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    def broken(*args, **kwargs):
+        raise DegenerateError("too few points after the range filter")
+
+    monkeypatch.setattr(E, "cached_lidar_poses", broken)
+    config = tiny_config(tmp_path / "out", n_starts=1, axis_aligned=True, ablations=("full",), poses="odometry")
+    records = E.run_eval(config)
+    assert [r.status for r in records] == ["failed", "failed"]
+    assert all(r.error.startswith("LiDAR odometry failed: DegenerateError") for r in records)
+    assert (tmp_path / "out" / "summary.md").is_file()
+
+
 def test_main_with_config_file_prints_table_and_refuses_existing_folder(tmp_path: Path, capsys) -> None:
     import yaml
 
     cfg = tmp_path / "fast.yaml"
     calibration = {k: list(v) if isinstance(v, tuple) else v for k, v in FAST_FIELDS.items()}
-    cfg.write_text(yaml.safe_dump({"calibration": calibration, **SECTIONS}))
+    cfg.write_text(yaml.safe_dump({"calibration": calibration, "synthetic": SECTIONS["synthetic"],
+                                   "proxy": SECTIONS["proxy"]}))
     out = tmp_path / "out"
     argv = ["--config", str(cfg), "--starts", "1", "--no-axis-aligned", "--perturb", "1,0.1", "--out", str(out)]
     assert E.main(argv) == 0, capsys.readouterr().err
@@ -189,7 +213,7 @@ def test_main_with_config_file_prints_table_and_refuses_existing_folder(tmp_path
     assert "[1/1] synthetic:default | full | 1 deg / 0.1 m #1: E_r" in captured.err
     (row,) = read_csv(out / "results.csv")
     assert np.isclose(float(row["E_r_init_deg"]), 1.0) and np.isclose(float(row["E_t_init_m"]), 0.1)
-    assert json.loads((out / "eval_config.json").read_text())["calibration"]["pyramid_scales"] == [0.5, 1.0]
+    assert json.loads((out / "eval_config.json").read_text())["calibration"]["pyramid_scales"] == [1.0]
     assert E.main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not empty" in err[0] and err[0].startswith("lsq-calib eval: error:")
