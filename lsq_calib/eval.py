@@ -69,7 +69,8 @@ ODOMETRY_POSE_SOURCE = "lidar odometry (scan-to-map point-to-plane ICP)"
 
 EXIT_CODES_HELP = (
     "exit codes: 0 ok (failed runs are recorded in the tables), 1 no run succeeded or another "
-    "lsq_calib error, 2 bad input file or folder, 3 bad option or configuration, 130 interrupted"
+    "lsq_calib error, 2 bad input file or folder, 3 bad option or configuration, 4 degenerate data and "
+    "5 diverged only when raised outside a run (inside one they are recorded), 130 interrupted"
 )
 
 
@@ -796,6 +797,17 @@ def write_tables(records: list[RunRecord], config: EvalConfig, out_dir: Path) ->
 
 
 # ------------------------------------------------------------------------------ command line
+class _HelpFormatter(argparse.HelpFormatter):
+    """Shows a default only where it says something (not None/False) and the help does not."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        quiet = action.default is None or action.default is False or action.default == argparse.SUPPRESS
+        if "default" not in text and not quiet and action.option_strings:
+            text += " (default: %(default)s)"
+        return text
+
+
 class _Parser(argparse.ArgumentParser):
     """Usage errors are bad options: exit code 3 with a one-line message, like the main CLI's errors."""
 
@@ -816,7 +828,7 @@ def build_parser() -> argparse.ArgumentParser:
             "ablations). Every dataset needs a ground-truth extrinsic."
         ),
         epilog=EXIT_CODES_HELP,
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_HelpFormatter,
     )
     p.add_argument("--dataset", action="append", metavar="SPEC",
                    help="dataset to evaluate, repeatable: synthetic[:PRESET] (presets: default, realistic, "
@@ -858,7 +870,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None, help="result folder (default: outputs/eval-<time>)")
     p.add_argument("--force", action="store_true",
                    help="allow writing into an existing, non-empty result folder (reuses its odometry cache)")
-    p.add_argument("-v", "--verbose", action="count", default=0, help="show the log (-vv for debug)")
+    p.add_argument("-v", "--verbose", action="count", default=None, help="show the log (-vv for debug)")
     return p
 
 
@@ -899,7 +911,8 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:  # --help (0) and usage errors (3)
         return int(exc.code or 0)
     warnings.filterwarnings("ignore", message="The TBB threading layer requires")
-    level = logging.WARNING if args.verbose == 0 else logging.INFO if args.verbose == 1 else logging.DEBUG
+    verbose = args.verbose or 0
+    level = logging.WARNING if verbose == 0 else logging.INFO if verbose == 1 else logging.DEBUG
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     try:
         config = config_from_args(args)
