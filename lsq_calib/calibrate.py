@@ -33,7 +33,7 @@ import numpy as np
 from .covariance import EigenReport, block_covariance, eigen_report
 from .datasets.base import Sequence
 from .errors import ConfigError, DegenerateError
-from .geometry import se3_inverse
+from .geometry import rotation_angle_deg, se3_inverse
 from .metrics import CalibrationError, calibration_error
 from .proxy import GaussianProxy, ProxyConfig, build_proxy
 from .render import RenderConfig
@@ -109,17 +109,22 @@ class CalibrationConfig:
         ``"cgnr"`` (matrix-free CG over extrinsic + appearance; 4x faster than Schur with the
         rendered photometric term, whose colours are coupled).
     covariance_method : ``"sandwich"`` (frames and image tiles as independent groups) or ``"plain"``.
-    covariance_tile_px : tile edge of the sandwich groups, pixels of the finest level.
+    covariance_tile_px : tile edge of the sandwich groups of rendered terms, pixels of the finest level.
+    covariance_cell_m : edge of the world cells that group the photo-consistency observations
+        for the sandwich (all views of the Gaussians in a cell are one group), m.
+    geometry_refit_deg : the geometry stage runs again only when the extrinsic rotation moved by
+        more than this since the last geometry fit (the depth residuals see only the rotation;
+        always at the first round of the first level).
     proxy, render : settings of the proxy construction and of the renderer.
     seed : pixel sampling seed.
     """
 
     pyramid_scales: tuple[float, ...] = (0.25, 0.5, 1.0)
-    max_rounds: int = 3
+    max_rounds: int = 2
     tol_rotation_deg: float = 0.01
     tol_translation_m: float = 0.002
     geometry_iterations: int = 3
-    appearance_iterations: int = 30
+    appearance_iterations: int = 20
     joint_iterations: int = 10
     max_frames: int = 20
     photometric: str = "consistency"
@@ -149,6 +154,8 @@ class CalibrationConfig:
     appearance_solver: str = "schur"
     covariance_method: str = "sandwich"
     covariance_tile_px: int = 32
+    covariance_cell_m: float = 2.0
+    geometry_refit_deg: float = 0.5
     proxy: ProxyConfig = field(default_factory=lambda: ProxyConfig(grayscale=True))
     render: RenderConfig = field(default_factory=RenderConfig)
     seed: int = 0
@@ -396,6 +403,10 @@ def calibrate(
     converged = False
     t = time.perf_counter()
     finest = max(config.pyramid_scales)
+    # one uniform key per Gaussian for the weighted draws of observations: the selection then
+    # changes between rounds only where visibility or image gradients change
+    priority = rng.uniform(1e-12, 1.0, size=len(proxy.means))
+    R_geometry_fit: np.ndarray | None = None
     for scale in config.pyramid_scales:
         problem = _Problem(sequence, T_world_lidar, frames, grays, scans, map_world, config, scale, rng)
         converged = False
@@ -407,7 +418,7 @@ def calibrate(
             # fit the appearance to this level's samples before the extrinsic may move
             say(f"appearance (scale {scale:g})")
             T_before = blocks[EXTRINSIC].value
-            image_terms, blocks = _round_image_terms(problem, proxy, blocks, level_terms, config)
+            image_terms, blocks = _round_image_terms(problem, proxy, blocks, level_terms, config, priority)
             res = solve(image_terms, blocks, list(APPEARANCE_BLOCKS),
                         replace(_appearance_options(config), max_iterations=config.appearance_prefit_iterations,
                                 schur_block=None, keep_jacobian=False))
@@ -415,22 +426,28 @@ def calibrate(
             stages.append(_record("appearance", scale, -1, res, T_before, blocks[EXTRINSIC].value))
         for rnd in range(config.max_rounds):
             T_before = blocks[EXTRINSIC].value
-            depth_terms = _depth_terms(problem, proxy, blocks[EXTRINSIC].value, config, warmup=(rnd == 0))
             if config.gradient_decoupling:
-                say(f"geometry (scale {scale:g}, round {rnd + 1})")
-                res = solve(depth_terms, blocks, list(GEOMETRY_BLOCKS),
-                            SolverOptions(max_iterations=config.geometry_iterations, linear_solver="cgnr",
-                                          cg_rtol=1e-4, cg_maxiter=100, min_diagonal=config.min_diagonal,
-                                          initial_lambda=config.geometry_initial_lambda))
-                blocks = dict(res.blocks)
-                stages.append(_record("geometry", scale, rnd, res, T_before, blocks[EXTRINSIC].value))
+                R_now = blocks[EXTRINSIC].value[:3, :3]
+                moved_deg = np.inf if R_geometry_fit is None else float(rotation_angle_deg(R_now @ R_geometry_fit.T))
+                if moved_deg > config.geometry_refit_deg:
+                    say(f"geometry (scale {scale:g}, round {rnd + 1})")
+                    depth_terms = _depth_terms(problem, proxy, blocks[EXTRINSIC].value, config,
+                                               warmup=R_geometry_fit is None)
+                    res = solve(depth_terms, blocks, list(GEOMETRY_BLOCKS),
+                                SolverOptions(max_iterations=config.geometry_iterations, linear_solver="cgnr",
+                                              cg_rtol=1e-4, cg_maxiter=100, min_diagonal=config.min_diagonal,
+                                              initial_lambda=config.geometry_initial_lambda))
+                    blocks = dict(res.blocks)
+                    R_geometry_fit = R_now
+                    stages.append(_record("geometry", scale, rnd, res, T_before, blocks[EXTRINSIC].value))
                 say(f"appearance + extrinsic (scale {scale:g}, round {rnd + 1})")
-                image_terms, blocks = _round_image_terms(problem, proxy, blocks, level_terms, config)
+                image_terms, blocks = _round_image_terms(problem, proxy, blocks, level_terms, config, priority)
                 res = solve(image_terms, blocks, [EXTRINSIC, *APPEARANCE_BLOCKS], _appearance_options(config))
                 stage_name = "appearance+extrinsic"
             else:
                 say(f"joint (scale {scale:g}, round {rnd + 1})")
-                image_terms, blocks = _round_image_terms(problem, proxy, blocks, level_terms, config)
+                depth_terms = _depth_terms(problem, proxy, blocks[EXTRINSIC].value, config, warmup=(rnd == 0))
+                image_terms, blocks = _round_image_terms(problem, proxy, blocks, level_terms, config, priority)
                 res = solve(depth_terms + image_terms, blocks, [EXTRINSIC, *APPEARANCE_BLOCKS, *GEOMETRY_BLOCKS],
                             SolverOptions(max_iterations=config.joint_iterations, linear_solver="cgnr",
                                           cg_rtol=1e-4, cg_maxiter=100, min_diagonal=config.min_diagonal,
@@ -549,7 +566,7 @@ def _level_image_terms(problem: _Problem, proxy: GaussianProxy, config: Calibrat
 
 
 def _round_image_terms(problem: _Problem, proxy: GaussianProxy, blocks: dict[str, ParameterBlock],
-                       level_terms: list[Term], config: CalibrationConfig
+                       level_terms: list[Term], config: CalibrationConfig, priority: np.ndarray
                        ) -> tuple[list[Term], dict[str, ParameterBlock]]:
     """The image terms of one appearance + extrinsic stage, and the blocks to start it from.
 
@@ -566,7 +583,7 @@ def _round_image_terms(problem: _Problem, proxy: GaussianProxy, blocks: dict[str
     obs = select_observations(current, problem.camera, {t: T_cam_lidar @ T_lidar_world[t] for t in frames},
                               {t: problem.images[t] for t in frames}, config.consistency_gaussians, problem.rng,
                               min_views=config.consistency_min_views, min_gradient=config.consistency_min_gradient,
-                              depth_margin=config.vsm_tau, render_config=config.render)
+                              depth_margin=config.vsm_tau, render_config=config.render, priority=priority)
     if obs.n_gaussians < 50:
         raise DegenerateError(f"only {obs.n_gaussians} Gaussians are seen in {config.consistency_min_views} frames "
                               "with image texture: too little overlap between the LiDAR map and the images")
@@ -581,13 +598,17 @@ def _round_image_terms(problem: _Problem, proxy: GaussianProxy, blocks: dict[str
 
 
 def _covariance_groups(terms: list[Term], result: SolveResult, config: CalibrationConfig) -> np.ndarray:
-    """Independent groups of the residual rows for the sandwich: (term, frame, image tile)."""
+    """Independent groups of the residual rows for the sandwich: world cells for the
+    photo-consistency term, (frame, image tile) for the rendered terms."""
     m = result.residuals.size
     groups = np.zeros(m, dtype=np.int64)
     offset = 0
     for term in terms:
         rows = result.term_slices[term.name]
-        ids = term.block.sample_groups(config.covariance_tile_px)
+        if isinstance(term.block, PhotoConsistencyResidual):
+            ids = term.block.space_groups(config.covariance_cell_m)
+        else:
+            ids = term.block.sample_groups(config.covariance_tile_px)
         groups[rows] = ids + offset
         offset += int(ids.max()) + 1 if len(ids) else 0
     return groups

@@ -39,6 +39,7 @@ from collections.abc import Mapping, Sequence
 from collections.abc import Set as AbstractSet
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import scipy.sparse as sp
 
@@ -90,6 +91,8 @@ def select_observations(
     border_px: float = 3.0,
     min_depth: float = 1.0,
     render_config: RenderConfig = RenderConfig(),
+    priority: np.ndarray | None = None,
+    edge_window_px: int = 5,
 ) -> Observations:
     """Gaussians seen unoccluded in at least ``min_views`` frames, drawn with weight ``|grad I|``.
 
@@ -107,6 +110,13 @@ def select_observations(
     depth_margin : relative depth agreement with the rendered depth that counts as visible.
     border_px : projections closer than this to the image border are not used, pixels.
     min_depth : Gaussians closer than this to the camera are not used, m.
+    edge_window_px : a view is used only when the rendered depth over this window around the
+        projection stays within ``depth_margin`` (no depth discontinuity, no sky): at an occluding
+        contour the image mixes foreground and background differently in each frame, which
+        biases the extrinsic (0 disables the test).
+    priority : (G,) uniform numbers in (0, 1], one per Gaussian, of the weighted draw (keys
+        ``log(priority) / gradient``); pass the same array every round so that the selection
+        changes only where visibility or gradients do. Drawn from ``rng`` when ``None``.
 
     Returns
     -------
@@ -130,6 +140,14 @@ def select_observations(
         idx = np.flatnonzero(ok)
         d = sample_image(depth, uv[idx])
         seen = (d > 0) & (np.abs(d - p[idx, 2]) <= depth_margin * p[idx, 2])
+        if edge_window_px > 1:
+            kernel = np.ones((edge_window_px, edge_window_px), np.uint8)
+            far = np.where(depth > 0, depth, np.inf).astype(np.float32)
+            d_max = cv2.dilate(np.where(depth > 0, depth, 1e6).astype(np.float32), kernel)
+            d_min = cv2.erode(far, kernel)
+            ui = np.clip(np.rint(uv[idx, 0]).astype(np.int64), 0, camera.width - 1)
+            vi = np.clip(np.rint(uv[idx, 1]).astype(np.int64), 0, camera.height - 1)
+            seen &= (d_max[vi, ui] - d_min[vi, ui]) <= depth_margin * p[idx, 2]
         idx = idx[seen]
         visible[k, idx] = True
         pixels[k, idx] = uv[idx]
@@ -139,7 +157,8 @@ def select_observations(
     views = visible.sum(axis=0)
     eligible = np.flatnonzero((views >= min_views) & (grad_max >= min_gradient))
     if len(eligible) > max_gaussians:
-        keys = np.log(rng.uniform(size=len(eligible))) / grad_max[eligible]
+        u = rng.uniform(size=len(eligible)) if priority is None else np.asarray(priority)[eligible]
+        keys = np.log(np.maximum(u, 1e-300)) / grad_max[eligible]
         eligible = np.sort(eligible[np.argpartition(-keys, max_gaussians - 1)[:max_gaussians]])
     k_idx, g_idx = np.nonzero(visible[:, eligible])
     order = np.lexsort((k_idx, g_idx))
@@ -275,6 +294,18 @@ class PhotoConsistencyResidual:
         keys = (self.obs.frame.astype(np.int64) * (n_tx * 10_000) + ty * n_tx + tx)
         _, ids = np.unique(keys, return_inverse=True)
         return ids.astype(np.int64)
+
+    def space_groups(self, cell_m: float) -> np.ndarray:
+        """Group id (K,) of every observation: one group per world cell of edge ``cell_m`` (m).
+
+        All views of one Gaussian, and of its neighbours, share a group: their errors are
+        correlated through the Gaussian's position and the texture around it.
+        """
+        if cell_m <= 0:
+            raise ConfigError(f"cell size must be > 0 m, got {cell_m}")
+        cells = np.floor(self.template.means[self.obs.gaussian] / cell_m).astype(np.int64)
+        _, ids = np.unique(cells, axis=0, return_inverse=True)
+        return ids.reshape(-1).astype(np.int64)
 
 
 class ExposureGaugeResidual:

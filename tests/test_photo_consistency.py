@@ -1,0 +1,188 @@
+"""Photo-consistency at the Gaussian centres: Jacobians vs finite differences, visibility from the
+rendered depth, the colours' closed-form start, the exposure gauge, and the signal at the truth."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lsq_calib.errors import ConfigError
+from lsq_calib.geometry import se3_exp, se3_inverse
+from lsq_calib.residuals import (
+    EXTRINSIC,
+    ExposureGaugeResidual,
+    Observations,
+    PhotoConsistencyResidual,
+    proxy_values,
+    select_observations,
+)
+from lsq_calib.residuals.photo_consistency import fitted_colors
+from lsq_calib.sampling import sample_image
+
+from test_residuals import CAM, SMOOTH, T_CAM_LIDAR, T_WORLD_LIDAR, T_cam_world, plane_scene, random_scene
+
+
+def smooth_image(t: int) -> np.ndarray:
+    """A smooth (H, W) test image per frame (so central differences match the interpolant)."""
+    v, u = np.mgrid[0 : CAM.height, 0 : CAM.width].astype(float)
+    return 0.5 + 0.3 * np.sin(0.21 * u + 0.4 * t) * np.cos(0.17 * v - 0.3 * t)
+
+
+IMAGES = {t: smooth_image(t) for t in range(3)}
+
+
+def linear_image(t: int) -> np.ndarray:
+    """An image linear in (u, v): bilinear interpolation and central differences are both exact."""
+    v, u = np.mgrid[0 : CAM.height, 0 : CAM.width].astype(float)
+    return 0.2 + 0.1 * t + (0.011 - 0.003 * t) * u + (0.007 + 0.002 * t) * v
+
+
+LINEAR = {t: linear_image(t) for t in range(3)}
+
+
+def all_observations(proxy) -> Observations:
+    """Every Gaussian in every frame (no visibility test), for the Jacobian checks."""
+    G = len(proxy.means)
+    frame = np.repeat(np.arange(3), G)
+    gaussian = np.tile(np.arange(G), 3)
+    return Observations(frame, gaussian, np.zeros((3 * G, 2)))
+
+
+def fd_jacobian(block, values, name, eps):
+    base = values[name]
+    if name == EXTRINSIC:
+        cols = []
+        for k in range(6):
+            d = np.zeros(6)
+            d[k] = eps
+            v_p, v_m = dict(values), dict(values)
+            v_p[name] = se3_exp(d) @ base
+            v_m[name] = se3_exp(-d) @ base
+            cols.append((block.evaluate(v_p, False, frozenset())[0] - block.evaluate(v_m, False, frozenset())[0]) / (2 * eps))
+        return np.column_stack(cols)
+    cols = []
+    for k in range(base.size):
+        v_p, v_m = dict(values), dict(values)
+        x = base.copy(); x[k] += eps; v_p[name] = x
+        x = base.copy(); x[k] -= eps; v_m[name] = x
+        cols.append((block.evaluate(v_p, False, frozenset())[0] - block.evaluate(v_m, False, frozenset())[0]) / (2 * eps))
+    return np.column_stack(cols)
+
+
+@pytest.mark.parametrize("name", [EXTRINSIC, "means", "colors", "exposure"])
+def test_jacobians_match_finite_differences(rng, name):
+    proxy = random_scene(rng, G=25)
+    block = PhotoConsistencyResidual(proxy, CAM, T_WORLD_LIDAR, all_observations(proxy), LINEAR)
+    values = proxy_values(proxy)
+    values[EXTRINSIC] = T_CAM_LIDAR
+    r, jac = block.evaluate(values, True, frozenset([name]))
+    assert block.mask.mean() > 0.5  # most Gaussians project into every frame
+    J = jac[name].toarray() if hasattr(jac[name], "toarray") else jac[name]
+    J_fd = fd_jacobian(block, values, name, 1e-6)
+    rows = block.mask
+    np.testing.assert_allclose(J[rows], J_fd[rows], rtol=1e-6, atol=1e-7)
+    assert np.all(J[~rows] == 0) and np.all(r[~rows] == 0)
+
+
+def test_residual_is_zero_when_colours_are_the_image_at_the_centres(rng):
+    proxy = random_scene(rng, G=30)
+    obs = Observations(np.zeros(30, dtype=np.int64), np.arange(30), np.zeros((30, 2)))
+    block = PhotoConsistencyResidual(proxy, CAM, T_WORLD_LIDAR, obs, IMAGES)
+    values = proxy_values(proxy)
+    values[EXTRINSIC] = T_CAM_LIDAR
+    values["colors"] = fitted_colors(block, values)
+    r, _ = block.evaluate(values, False, frozenset())
+    # one view per Gaussian: the least-squares colour explains it exactly, exposure included
+    np.testing.assert_allclose(r[block.mask], 0.0, atol=1e-12)
+    p = (T_cam_world(0) @ np.c_[proxy.means, np.ones(30)].T).T[:, :3]
+    uv, _ = CAM.project(p)
+    inside = block.mask
+    c = values["colors"].reshape(-1)[inside]
+    np.testing.assert_allclose(c, sample_image(IMAGES[0], uv[inside]), atol=1e-12)  # frame 0 has gain 1, bias 0
+
+
+def test_selection_drops_occluded_and_contour_views():
+    # a front plane at 4 m covering the left half of camera 0, a back plane at 8 m behind it
+    front = plane_scene(4.0, T_cam_world(0), spacing=0.2)
+    keep = (front.means @ T_cam_world(0)[:3, :3].T + T_cam_world(0)[:3, 3])[:, 0] < 0
+    back = plane_scene(8.0, T_cam_world(0), spacing=0.3)
+    from dataclasses import replace
+
+    proxy = replace(front, means=np.vstack([front.means[keep], back.means]),
+                    log_scales=np.vstack([front.log_scales[keep], back.log_scales]),
+                    rotations=np.vstack([front.rotations[keep], back.rotations]),
+                    opacity_logits=np.concatenate([front.opacity_logits[keep], back.opacity_logits]),
+                    colors=np.vstack([front.colors[keep], back.colors]))
+    n_front = int(keep.sum())
+    images = {0: IMAGES[0]}
+    obs = select_observations(proxy, CAM, {0: T_cam_world(0)}, images, 10_000, np.random.default_rng(0),
+                              min_views=1, min_gradient=0.0, render_config=SMOOTH, edge_window_px=0)
+    seen_back = obs.gaussian[obs.gaussian >= n_front] - n_front
+    p_back = back.means[seen_back] @ T_cam_world(0)[:3, :3].T + T_cam_world(0)[:3, 3]
+    assert len(seen_back) > 20
+    assert np.all(p_back[:, 0] > -0.3)  # back-plane Gaussians behind the front plane are occluded
+    with_window = select_observations(proxy, CAM, {0: T_cam_world(0)}, images, 10_000, np.random.default_rng(0),
+                                      min_views=1, min_gradient=0.0, render_config=SMOOTH, edge_window_px=5)
+    assert 0 < len(with_window) < len(obs)  # views next to the occluding contour are dropped
+    u_edge = CAM.cx  # the contour projects near the principal point's column
+    assert np.min(np.abs(with_window.pixel[:, 0] - u_edge)) > 1.0
+    # min_views counts frames: one frame cannot give two views
+    none = select_observations(proxy, CAM, {0: T_cam_world(0)}, images, 10_000, np.random.default_rng(0),
+                               min_views=2, min_gradient=0.0, render_config=SMOOTH)
+    assert len(none) == 0
+
+
+def test_cost_is_lowest_at_the_true_extrinsic():
+    # a textured world plane (z = 5 m of camera 0) imaged by the three cameras, Gaussians on it
+    proxy = plane_scene(5.0, T_cam_world(0), spacing=0.25)
+    T_world_cam0 = se3_inverse(T_cam_world(0))
+    p0, normal = T_world_cam0[:3, 3] + 5.0 * T_world_cam0[:3, 2], T_world_cam0[:3, 2]
+
+    def texture(p_world):
+        return 0.5 + 0.25 * np.sin(2.1 * p_world[:, 0]) * np.cos(1.7 * p_world[:, 1]) + 0.1 * np.sin(2.3 * p_world[:, 2])
+
+    v, u = np.mgrid[0 : CAM.height, 0 : CAM.width].astype(float)
+    rays_cam = CAM.unproject(np.c_[u.ravel(), v.ravel()], np.ones(u.size))
+    images = {}
+    for t in range(3):
+        T_world_cam = se3_inverse(T_cam_world(t))
+        d = rays_cam @ T_world_cam[:3, :3].T
+        o = T_world_cam[:3, 3]
+        hit = o + d * ((p0 - o) @ normal / (d @ normal))[:, None]
+        images[t] = texture(hit).reshape(u.shape)
+    obs = all_observations(proxy)
+    block = PhotoConsistencyResidual(proxy, CAM, T_WORLD_LIDAR, obs, images)
+    values = proxy_values(proxy)
+    ratios = []
+    for axis in range(6):
+        costs = []
+        for d in (-0.02, 0.0, 0.02):
+            xi = np.zeros(6)
+            xi[axis] = d
+            values[EXTRINSIC] = se3_exp(xi) @ T_CAM_LIDAR
+            values["exposure"] = np.tile([1.0, 0.0], 3)  # the images have no exposure change
+            values["colors"] = fitted_colors(block, values)
+            r, _ = block.evaluate(values, False, frozenset())
+            costs.append(float(np.sum(r[block.mask] ** 2)) / block.mask.sum())
+        ratios.append(min(costs[0], costs[2]) / costs[1])
+    # every rotation changes what the cameras see
+    assert min(ratios[3:]) > 2, ratios
+    # a translation within the plane maps the plane onto itself, and one along its normal nearly
+    # so for cameras moving along it: one plane cannot fix the translation (why the calibration
+    # needs structure at several depths and orientations)
+    assert max(ratios[:3]) < 2, ratios
+
+
+def test_exposure_gauge_and_bad_input(rng):
+    proxy = random_scene(rng, G=5)
+    gauge = ExposureGaugeResidual(proxy, 1)
+    values = proxy_values(proxy)
+    r, jac = gauge.evaluate(values, True, frozenset(["exposure"]))
+    np.testing.assert_allclose(r, [1.2 - 1.0, -0.1])
+    assert jac["exposure"].shape == (2, proxy.exposure.size) and jac["exposure"][0, 2] == 1 and jac["exposure"][1, 3] == 1
+    with pytest.raises(ConfigError):
+        ExposureGaugeResidual(proxy, 7)
+    with pytest.raises(ConfigError):
+        PhotoConsistencyResidual(proxy, CAM, T_WORLD_LIDAR, Observations(np.array([5]), np.array([0]), np.zeros((1, 2))),
+                                 IMAGES)
+    with pytest.raises(ConfigError):
+        PhotoConsistencyResidual(proxy, CAM, T_WORLD_LIDAR, all_observations(proxy), {0: IMAGES[0]})
