@@ -187,7 +187,7 @@ class CalibrationConfig:
 
 @dataclass(frozen=True)
 class StageRecord:
-    """One LM stage of the schedule."""
+    """One LM stage of the schedule (``term_costs``: final cost of each residual term by name)."""
 
     stage: str
     level: float
@@ -201,6 +201,7 @@ class StageRecord:
     delta_rotation_deg: float
     delta_translation_m: float
     wall_time_s: float
+    term_costs: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -291,22 +292,23 @@ class _Problem:
     def depth_samples(self, R_cam_lidar: np.ndarray) -> tuple[list[FrameSamples], list[FrameSamples]]:
         cfg = self.config
         sparse, dense = [], []
+        # all sparse draws first: the sparse samples do not depend on whether dense depth is on
         for t in self.frames:
             px, inv = lidar_inverse_depth_samples(self.camera, R_cam_lidar, self.scans[t])
             if len(px) > cfg.depth_pixels:
                 keep = self.rng.choice(len(px), cfg.depth_pixels, replace=False)
                 px, inv = px[keep], inv[keep]
             sparse.append(FrameSamples(int(t), px, inv))
-            if cfg.dense_depth:
-                T_virtual = np.eye(4)
-                T_virtual[:3, :3] = R_cam_lidar
-                T_cam_world_virtual = T_virtual @ se3_inverse(self.T_world_lidar[t])
-                inv_img = dense_inverse_depth_image(self.camera, T_cam_world_virtual, self.map_world)
-                v, u = np.nonzero(inv_img > 0)
-                if len(u) > cfg.depth_pixels:
-                    keep = self.rng.choice(len(u), cfg.depth_pixels, replace=False)
-                    u, v = u[keep], v[keep]
-                dense.append(FrameSamples(int(t), np.c_[u, v].astype(float), inv_img[v, u]))
+        for t in self.frames if cfg.dense_depth else ():
+            T_virtual = np.eye(4)
+            T_virtual[:3, :3] = R_cam_lidar
+            T_cam_world_virtual = T_virtual @ se3_inverse(self.T_world_lidar[t])
+            inv_img = dense_inverse_depth_image(self.camera, T_cam_world_virtual, self.map_world)
+            v, u = np.nonzero(inv_img > 0)
+            if len(u) > cfg.depth_pixels:
+                keep = self.rng.choice(len(u), cfg.depth_pixels, replace=False)
+                u, v = u[keep], v[keep]
+            dense.append(FrameSamples(int(t), np.c_[u, v].astype(float), inv_img[v, u]))
         return sparse, dense
 
     def photometric_samples(self) -> list[FrameSamples]:
@@ -333,7 +335,8 @@ def _record(stage: str, level: float, rnd: int, res: SolveResult, T_before: np.n
     log.info("%s (scale %.2f, round %d): cost %.4g -> %.4g in %d it (%s); extrinsic moved %.4f deg, %.4f m",
              stage, level, rnd, res.initial_cost, res.cost, res.n_iterations, res.message, dr, dt)
     return StageRecord(stage, level, rnd, res.status, res.message, res.n_iterations, res.initial_cost, res.cost,
-                       tuple(res.cost_history), dr, dt, res.wall_time_s)
+                       tuple(res.cost_history), dr, dt, res.wall_time_s,
+                       {name: float(c) for name, c in res.term_costs.items()})
 
 
 def needed_image_frames(frames: np.ndarray, offsets: tuple[int, ...], n: int, reprojection: bool) -> list[int]:
