@@ -1,9 +1,16 @@
 """``calibrate()``: block-coordinate Levenberg-Marquardt over the Gaussian proxy (the library call).
 
-Status: experimental. The schedule runs end to end, but on the synthetic default scene the
-appearance + extrinsic stage does not yet reduce a 2 deg / 0.2 m initial error: the proxy's
-colours, initialised by projecting the images under the initial extrinsic, absorb the
-misalignment (see the notes of issue 5). The CLI does not call it yet.
+Status (measured, README "Calibration results"): on the synthetic default scene a 2 deg / 0.2 m
+start ends at 0.06-0.11 deg and 0.7-6 cm (the issue's target is 0.1 deg / 2 cm); the weak
+directions are the translation along the optical axis and the roll about it. On the real KITTI
+sample it does not yet converge (about 1 deg left), and the covariance is over-confident (the
+true error is several sigma): it does not include the model and convergence errors that dominate.
+
+The image term is photo-consistency at the Gaussian centres
+(:mod:`lsq_calib.residuals.photo_consistency`): every observed Gaussian has one colour that all
+frames seeing it must agree on. The paper's rendered-pixel photometric term stays available
+(``photometric="rendered"``); at CPU-affordable sample counts its colours absorb the
+misalignment and it does not converge.
 
 Schedule (DESIGN.md section 5; the paper's gradient decoupling as block-coordinate descent)::
 
@@ -16,8 +23,9 @@ Schedule (DESIGN.md section 5; the paper's gradient decoupling as block-coordina
             stop when the extrinsic update is below tolerance
     covariance of T_cam_lidar at the last appearance + extrinsic solution
 
-The first round's geometry stage is the warm-up (sparse depth only); dense depth joins from the
-second round on. With ``gradient_decoupling=False`` the two stages are replaced by one joint LM
+The first geometry fit is the warm-up (sparse depth only); dense depth joins from the second on.
+The geometry is refitted only when the rotation moved by ``geometry_refit_deg`` since the last
+fit (the depth residuals see only the rotation). With ``gradient_decoupling=False`` the two stages are replaced by one joint LM
 over every block and every residual (the paper's "Base").
 """
 from __future__ import annotations
@@ -94,7 +102,11 @@ class CalibrationConfig:
     weight_reprojection, weight_sparse_depth, weight_dense_depth : the paper's lambdas.
     loss, f_scale : robust loss of every term (IRLS) and its threshold in sigmas.
     vsm_beta, vsm_tau : sharpness (1/m) and relative depth margin of the volumetric soft mask.
-    gradient_decoupling, dense_depth, soft_mask, reprojection : ablation switches.
+    gradient_decoupling, dense_depth, soft_mask, reprojection : ablation switches. The
+        reprojection term is off by default: it renders depth with Jacobians at every pair's
+        samples in every LM evaluation (several times the photometric term's cost), and its
+        benefit in this schedule is not measured yet; before the photo-consistency term it
+        alone took 2 deg / 0.2 m to 0.8 deg / 0.12 m on the synthetic default.
     min_diagonal : floor of the Marquardt damping diagonal, in whitened units (1/sigma^2 per unit of
         the parameter): Gaussians that a few samples barely see got logit and colour steps of 1e5
         with the solver's default floor (1e-6) and every geometry step was rejected.
@@ -147,7 +159,7 @@ class CalibrationConfig:
     gradient_decoupling: bool = True
     dense_depth: bool = True
     soft_mask: bool = True
-    reprojection: bool = True
+    reprojection: bool = False
     appearance_prefit_iterations: int = 0
     min_diagonal: float = 1.0
     geometry_initial_lambda: float = 10.0
