@@ -467,7 +467,7 @@ def run_once(sequence: Sequence, spec: DatasetSpec, ablation: str, start: Start,
     try:
         result: CalibrationResult = calibrate(sequence, calibration, T_cam_lidar_init=start.T_cam_lidar)
     except LsqCalibError as exc:
-        log.warning("%s / %s / %s failed: %s: %s", dataset, ablation, start.label, type(exc).__name__, exc)
+        log.info("%s / %s / %s failed: %s: %s", dataset, ablation, start.label, type(exc).__name__, exc)
         return failed(f"{type(exc).__name__}: {exc}", time.perf_counter() - t0)
     wall = time.perf_counter() - t0
     err = calibration_error(result.T_cam_lidar, T_gt)
