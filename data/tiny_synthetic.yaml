@@ -9,7 +9,7 @@ synthetic:
 proxy:
   voxel_size: 0.3
 calibration:
-  pyramid_scales: [0.5, 1.0]
+  pyramid_scales: [1.0]      # at 0.5 too few textured Gaussians are seen twice (DegenerateError)
   max_rounds: 1
   geometry_iterations: 1
   appearance_iterations: 5

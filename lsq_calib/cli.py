@@ -118,6 +118,16 @@ def main(argv: list[str] | None = None) -> int:
     if argv and argv[0] == "eval":
         return _run_eval(argv[1:])
     args = build_parser().parse_args(argv)
+    package_logger = logging.getLogger("lsq_calib")
+    previous_level = package_logger.level
+    try:
+        return _main(args)
+    finally:
+        package_logger.setLevel(previous_level)  # in-process callers (tests, notebooks) keep their logging
+
+
+def _main(args: argparse.Namespace) -> int:
+    """:func:`main` after parsing (the package logger's level is restored by the caller)."""
     # numba falls back from an old TBB to OpenMP and says so on every run: not the user's concern
     warnings.filterwarnings("ignore", message="The TBB threading layer requires")
     level = logging.WARNING if args.verbose == 0 else logging.INFO if args.verbose == 1 else logging.DEBUG

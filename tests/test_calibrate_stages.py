@@ -1,4 +1,4 @@
-"""Stages of the (experimental) calibration schedule on the tiny synthetic scene."""
+"""Stages of the calibration schedule on the tiny synthetic scene."""
 from __future__ import annotations
 
 from dataclasses import replace
@@ -59,4 +59,8 @@ def test_config_rejects_bad_values() -> None:
         C.CalibrationConfig(pyramid_scales=())
     with pytest.raises(ConfigError):
         C.CalibrationConfig(appearance_solver="magic")
-    assert replace(C.CalibrationConfig(), dense_depth=False).active_terms == ("sparse_depth", "photometric", "reprojection")
+    with pytest.raises(ConfigError):
+        C.CalibrationConfig(photometric="magic")
+    assert replace(C.CalibrationConfig(), dense_depth=False).active_terms == ("sparse_depth", "photometric")
+    assert replace(C.CalibrationConfig(), reprojection=True).active_terms == (
+        "sparse_depth", "dense_depth", "photometric", "reprojection")

@@ -121,13 +121,13 @@ def test_result_json_content(tiny_run) -> None:
     assert errors["init"]["E_r_deg"] == pytest.approx(2.0, abs=1e-6)
     assert errors["init"]["E_t_m"] == pytest.approx(0.2, abs=1e-9)
     assert errors["final"]["E_r_deg"] >= 0
-    assert [s["stage"] for s in data["stages"]] == ["geometry", "appearance+extrinsic"] * 2  # 2 levels x 1 round
+    assert [s["stage"] for s in data["stages"]] == ["geometry", "appearance+extrinsic"]  # 1 level x 1 round
     for s in data["stages"]:
         assert s["cost_history"][0] == pytest.approx(s["initial_cost"]) and s["cost_history"][-1] == pytest.approx(s["final_cost"])
     assert "synthetic" in data["pose_source"]
     # the effective config: the --config file's calibration and proxy sections, and --seed
     cal = data["config"]
-    assert cal["pyramid_scales"] == [0.5, 1.0] and cal["max_rounds"] == 1 and cal["reprojection"] is False
+    assert cal["pyramid_scales"] == [1.0] and cal["max_rounds"] == 1 and cal["reprojection"] is False
     assert cal["proxy"]["voxel_size"] == 0.3 and cal["proxy"]["grayscale"] is True and cal["seed"] == 1
     run = data["run"]
     assert run["init_source"].startswith("ground truth perturbed by 2 deg") and len(run["frame_ids"]) == 3
