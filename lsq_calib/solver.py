@@ -532,7 +532,10 @@ def factorize_spd(
             return dense_solver()
     if method in ("auto", "splu") and peel_dense_rows:
         row_nnz = np.diff(A.indptr)
-        dense_rows = np.flatnonzero(row_nnz > max(block_diagonal_max, _DENSE_ROW_FRACTION * n))
+        # dense relative to the matrix, or to its typical row (per-frame exposures seen by
+        # thousands of otherwise uncoupled colours: SuperLU took minutes on that arrow)
+        typical = float(np.median(row_nnz)) if n else 0.0
+        dense_rows = np.flatnonzero(row_nnz > max(block_diagonal_max, min(_DENSE_ROW_FRACTION * n, 50.0 * typical)))
         if 0 < dense_rows.size <= _MAX_DENSE_ROWS and dense_rows.size < n // 2:
             return _arrow_solver(
                 A, dense_rows, method, block_diagonal_max=block_diagonal_max, dense_max_size=dense_max_size
