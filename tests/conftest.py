@@ -25,3 +25,19 @@ def kitti_sample() -> Path:
     if not (path / "sequences" / "00" / "calib.txt").is_file():
         pytest.skip(f"{KITTI_SAMPLE_ENV}={root} does not hold sequences/00/calib.txt")
     return path
+
+
+#: The tiny synthetic scene's config file (3 frames at quarter resolution; seconds per run).
+TINY_CONFIG = Path(__file__).resolve().parents[1] / "data" / "tiny_synthetic.yaml"
+
+
+@pytest.fixture(scope="module")
+def tiny_scene(tmp_path_factory: pytest.TempPathFactory):
+    """``(sequence, sections)``: the tiny synthetic scene (built in a temporary cache) and the
+    sections of its config file."""
+    from lsq_calib.config_file import apply_overrides, read_config_file
+    from lsq_calib.datasets.synthetic import PRESETS, load_synthetic
+
+    sections = read_config_file(TINY_CONFIG)
+    synthetic = apply_overrides(PRESETS["default"], sections["synthetic"], "synthetic")
+    return load_synthetic(synthetic, cache_dir=tmp_path_factory.mktemp("tiny_cache")), sections

@@ -3,26 +3,20 @@ scene (seconds), and the regression on the synthetic default scene (minutes, mar
 from __future__ import annotations
 
 from dataclasses import FrozenInstanceError, replace
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from lsq_calib import calibrate as C
-from lsq_calib.config_file import apply_overrides, read_config_file
-from lsq_calib.datasets.synthetic import PRESETS, load_synthetic
+from lsq_calib.config_file import apply_overrides
+from lsq_calib.datasets.synthetic import load_synthetic
 from lsq_calib.geometry import se3_inverse
 from lsq_calib.metrics import calibration_error, perturb_extrinsic
 from lsq_calib.proxy import build_proxy
 
-TINY = Path(__file__).resolve().parents[1] / "data" / "tiny_synthetic.yaml"
-
-
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory: pytest.TempPathFactory):
-    sections = read_config_file(TINY)
-    synthetic = apply_overrides(PRESETS["default"], sections["synthetic"], "synthetic")
-    seq = load_synthetic(synthetic, cache_dir=tmp_path_factory.mktemp("cache"))
+def tiny(tiny_scene):
+    seq, sections = tiny_scene
     base = C.CalibrationConfig()
     config = apply_overrides(base, sections["calibration"], "calibration")
     config = replace(config, proxy=apply_overrides(base.proxy, sections["proxy"], "proxy"), pyramid_scales=(1.0,))

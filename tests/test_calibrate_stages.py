@@ -2,26 +2,19 @@
 from __future__ import annotations
 
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from lsq_calib import calibrate as C
-from lsq_calib.config_file import apply_overrides, read_config_file
-from lsq_calib.datasets.synthetic import PRESETS, load_synthetic
+from lsq_calib.config_file import apply_overrides
 from lsq_calib.proxy import build_proxy
 from lsq_calib.residuals import EXTRINSIC, GEOMETRY_BLOCKS, proxy_values
 from lsq_calib.solver import ParameterBlock, SolverOptions, solve
 
-TINY = Path(__file__).resolve().parents[1] / "data" / "tiny_synthetic.yaml"
-
-
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory: pytest.TempPathFactory):
-    sections = read_config_file(TINY)
-    synthetic = apply_overrides(PRESETS["default"], sections["synthetic"], "synthetic")
-    seq = load_synthetic(synthetic, cache_dir=tmp_path_factory.mktemp("cache"))
+def tiny(tiny_scene):
+    seq, sections = tiny_scene
     config = C.CalibrationConfig(proxy=apply_overrides(C.CalibrationConfig().proxy, sections["proxy"], "proxy"))
     proxy = build_proxy(seq, seq.T_world_lidar, seq.T_cam_lidar_gt, config.proxy)
     frames = C._select_frames(len(seq), config.max_frames)
