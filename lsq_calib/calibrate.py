@@ -95,6 +95,11 @@ class CalibrationConfig:
     consistency_gaussians, consistency_min_views, consistency_min_gradient : Gaussians drawn per
         round (weighted by image gradient), frames each must be seen in, and the gradient
         (intensity per pixel) below which a Gaussian carries no signal.
+    consistency_edge_window_px : views whose rendered depth varies by more than the soft mask's
+        margin over this window (pixels of the level) are dropped: occluding contours, where the
+        image mixes foreground and background differently in each frame (0 keeps them; measured
+        on the synthetic default: with the window the rotation error was lower, 0.04-0.08 deg
+        against 0.09-0.11 deg, and the translation error higher, 2-6 cm against 1-2.5 cm).
     photometric_pixels, depth_pixels, reprojection_pixels : samples per frame and level.
     reprojection_offsets : frame offsets ``s`` of the reprojection pairs ``(t, t+s)``.
     sigma_intensity : expected photometric noise, intensity units (images in [0, 1]).
@@ -143,6 +148,7 @@ class CalibrationConfig:
     consistency_gaussians: int = 20000
     consistency_min_views: int = 3
     consistency_min_gradient: float = 0.02
+    consistency_edge_window_px: int = 5
     photometric_pixels: int = 3000
     depth_pixels: int = 2000
     reprojection_pixels: int = 1500
@@ -598,7 +604,8 @@ def _round_image_terms(problem: _Problem, proxy: GaussianProxy, blocks: dict[str
     obs = select_observations(current, problem.camera, {t: T_cam_lidar @ T_lidar_world[t] for t in frames},
                               {t: problem.images[t] for t in frames}, config.consistency_gaussians, problem.rng,
                               min_views=config.consistency_min_views, min_gradient=config.consistency_min_gradient,
-                              depth_margin=config.vsm_tau, render_config=config.render, priority=priority)
+                              depth_margin=config.vsm_tau, render_config=config.render, priority=priority,
+                              edge_window_px=config.consistency_edge_window_px)
     if obs.n_gaussians < 50:
         raise DegenerateError(f"only {obs.n_gaussians} Gaussians are seen in {config.consistency_min_views} frames "
                               "with image texture: too little overlap between the LiDAR map and the images")
