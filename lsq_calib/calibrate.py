@@ -97,9 +97,10 @@ class CalibrationConfig:
         (intensity per pixel) below which a Gaussian carries no signal.
     consistency_edge_window_px : views whose rendered depth varies by more than the soft mask's
         margin over this window (pixels of the level) are dropped: occluding contours, where the
-        image mixes foreground and background differently in each frame (0 keeps them; measured
-        on the synthetic default: with the window the rotation error was lower, 0.04-0.08 deg
-        against 0.09-0.11 deg, and the translation error higher, 2-6 cm against 1-2.5 cm).
+        image mixes foreground and background differently in each frame. Off (0) by default:
+        the contours carry most of the translation signal. Measured on the synthetic default from
+        2 deg / 0.2 m: with a 5 px window E_r 0.03-0.13 deg but E_t 2.4-19 cm (one start kept
+        19 cm); without it E_r 0.09-0.11 deg and E_t 0.6-0.7 cm on the two starts measured.
     photometric_pixels, depth_pixels, reprojection_pixels : samples per frame and level.
     reprojection_offsets : frame offsets ``s`` of the reprojection pairs ``(t, t+s)``.
     sigma_intensity : expected photometric noise, intensity units (images in [0, 1]).
@@ -148,7 +149,7 @@ class CalibrationConfig:
     consistency_gaussians: int = 20000
     consistency_min_views: int = 3
     consistency_min_gradient: float = 0.02
-    consistency_edge_window_px: int = 5
+    consistency_edge_window_px: int = 0
     photometric_pixels: int = 3000
     depth_pixels: int = 2000
     reprojection_pixels: int = 1500
