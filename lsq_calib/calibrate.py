@@ -132,17 +132,20 @@ class CalibrationConfig:
         for the sandwich (all views of the Gaussians in a cell are one group), m.
     geometry_refit_deg : the geometry stage runs again only when the extrinsic rotation moved by
         more than this since the last geometry fit (the depth residuals see only the rotation;
-        always at the first round of the first level).
+        always at the first round of the first level). With 0.5 deg, 2 rounds and 20 iterations
+        a run took half the time but kept 5-9 cm of translation error on the synthetic default
+        (the image stages converge linearly under IRLS and were cut short); the defaults are the
+        measured slower schedule.
     proxy, render : settings of the proxy construction and of the renderer.
     seed : pixel sampling seed.
     """
 
     pyramid_scales: tuple[float, ...] = (0.25, 0.5, 1.0)
-    max_rounds: int = 2
+    max_rounds: int = 3
     tol_rotation_deg: float = 0.01
     tol_translation_m: float = 0.002
     geometry_iterations: int = 3
-    appearance_iterations: int = 20
+    appearance_iterations: int = 30
     joint_iterations: int = 10
     max_frames: int = 20
     photometric: str = "consistency"
@@ -174,7 +177,7 @@ class CalibrationConfig:
     covariance_method: str = "sandwich"
     covariance_tile_px: int = 32
     covariance_cell_m: float = 2.0
-    geometry_refit_deg: float = 0.5
+    geometry_refit_deg: float = 0.05
     proxy: ProxyConfig = field(default_factory=lambda: ProxyConfig(grayscale=True))
     render: RenderConfig = field(default_factory=RenderConfig)
     seed: int = 0

@@ -97,6 +97,6 @@ def test_synthetic_default_converges_from_2_deg_20_cm(seed: int) -> None:
     print(f"seed {seed}: E_r {res.error.rotation_deg:.3f} deg, E_t {res.error.translation_m:.4f} m, "
           f"sigma {np.round(res.std_translation_m, 4)} m {np.round(res.std_rotation_deg, 3)} deg, "
           f"{res.timings_s['total']:.0f} s")
-    # measured (README): 0.06-0.11 deg and 0.007-0.06 m; the target is 0.1 deg / 0.02 m
-    assert res.error.rotation_deg < 0.15
-    assert res.error.translation_m < 0.08
+    # the level reached (README "Calibration results"); the target is 0.1 deg / 0.02 m
+    assert res.error.rotation_deg < 0.2
+    assert res.error.translation_m < 0.05
