@@ -1,10 +1,11 @@
 """``calibrate()``: block-coordinate Levenberg-Marquardt over the Gaussian proxy (the library call).
 
-Status (measured, README "Calibration results"): on the synthetic default scene a 2 deg / 0.2 m
-start ends at 0.06-0.11 deg and 0.7-6 cm (the issue's target is 0.1 deg / 2 cm); the weak
-directions are the translation along the optical axis and the roll about it. On the real KITTI
-sample it does not yet converge (about 1 deg left), and the covariance is over-confident (the
-true error is several sigma): it does not include the model and convergence errors that dominate.
+Status (measured, README "Calibration results"): on the synthetic default scene 2 deg / 0.2 m
+and axis-aligned starts end at 0.09-0.11 deg and 0.6-1.5 cm (the issue's target is 0.1 deg /
+2 cm); the weak directions are the translation along the optical axis and the roll about it. On
+the real KITTI sample the result depends on the start and the schedule (0.058 deg / 9 cm from
+one start, 0.68 deg and a divergence to 4.2 deg from others). The covariance is over-confident
+(the true error is several sigma): it does not include the model and convergence errors.
 
 The image term is photo-consistency at the Gaussian centres
 (:mod:`lsq_calib.residuals.photo_consistency`): every observed Gaussian has one colour that all
