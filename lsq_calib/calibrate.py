@@ -614,7 +614,8 @@ def _round_image_terms(problem: _Problem, proxy: GaussianProxy, blocks: dict[str
     if obs.n_gaussians < 50:
         raise DegenerateError(f"only {obs.n_gaussians} Gaussians are seen in {config.consistency_min_views} frames "
                               "with image texture: too little overlap between the LiDAR map and the images")
-    block = PhotoConsistencyResidual(proxy, problem.camera, problem.T_world_lidar, obs, problem.images)
+    block = PhotoConsistencyResidual(proxy, problem.camera, problem.T_world_lidar, obs, problem.images,
+                                     group_cell_m=config.covariance_cell_m)
     blocks = dict(blocks)
     blocks["colors"] = ParameterBlock("colors", fitted_colors(block, values))
     log.debug("photo-consistency: %d observations of %d Gaussians", len(obs), obs.n_gaussians)
@@ -632,10 +633,7 @@ def _covariance_groups(terms: list[Term], result: SolveResult, config: Calibrati
     offset = 0
     for term in terms:
         rows = result.term_slices[term.name]
-        if isinstance(term.block, PhotoConsistencyResidual):
-            ids = term.block.space_groups(config.covariance_cell_m)
-        else:
-            ids = term.block.sample_groups(config.covariance_tile_px)
+        ids = term.block.sample_groups(config.covariance_tile_px)
         groups[rows] = ids + offset
         offset += int(ids.max()) + 1 if len(ids) else 0
     return groups

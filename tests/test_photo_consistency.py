@@ -186,3 +186,19 @@ def test_exposure_gauge_and_bad_input(rng):
                                  IMAGES)
     with pytest.raises(ConfigError):
         PhotoConsistencyResidual(proxy, CAM, T_WORLD_LIDAR, all_observations(proxy), {0: IMAGES[0]})
+
+
+def test_groups_are_world_cells(rng):
+    proxy = random_scene(rng, G=40)
+    obs = all_observations(proxy)
+    block = PhotoConsistencyResidual(proxy, CAM, T_WORLD_LIDAR, obs, IMAGES, group_cell_m=0.5)
+    groups = block.sample_groups(32)
+    assert groups.shape == (len(obs),)
+    # every view of one Gaussian is in one group, whatever the frame
+    for g in range(40):
+        assert len(np.unique(groups[obs.gaussian == g])) == 1
+    cells = np.floor(proxy.means / 0.5).astype(int)
+    same_cell = np.all(cells[obs.gaussian][:, None] == cells[obs.gaussian][None], axis=2)
+    np.testing.assert_array_equal(groups[:, None] == groups[None], same_cell)
+    with pytest.raises(ConfigError):
+        PhotoConsistencyResidual(proxy, CAM, T_WORLD_LIDAR, obs, IMAGES, group_cell_m=0.0)

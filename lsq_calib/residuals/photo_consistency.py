@@ -177,6 +177,7 @@ class PhotoConsistencyResidual:
     T_world_lidar : (N, 4, 4) LiDAR poses.
     observations : the (frame, Gaussian) pairs (:func:`select_observations`).
     images : frame -> (H, W) float image in [0, 1] (pre-smoothed, at the camera's resolution).
+    group_cell_m : edge of the world cells that group correlated observations (:meth:`sample_groups`), m.
 
     ``parameter_names = ("T_cam_lidar", "means", "colors", "exposure")``.
 
@@ -188,7 +189,7 @@ class PhotoConsistencyResidual:
     parameter_names = (EXTRINSIC, "means", "colors", "exposure")
 
     def __init__(self, template: GaussianProxy, camera: Camera, T_world_lidar: np.ndarray,
-                 observations: Observations, images: Mapping[int, np.ndarray]) -> None:
+                 observations: Observations, images: Mapping[int, np.ndarray], group_cell_m: float = 2.0) -> None:
         T_world_lidar = np.asarray(T_world_lidar, dtype=float)
         if T_world_lidar.ndim != 3 or T_world_lidar.shape[1:] != (4, 4):
             raise ConfigError(f"T_world_lidar must be (N, 4, 4), got {T_world_lidar.shape}")
@@ -198,6 +199,9 @@ class PhotoConsistencyResidual:
             raise ConfigError("residual blocks need an undistorted camera")
         if len(observations) == 0:
             raise ConfigError("photo-consistency needs at least one observation")
+        if not group_cell_m > 0:
+            raise ConfigError(f"group_cell_m must be > 0 m, got {group_cell_m}")
+        self.group_cell_m = float(group_cell_m)
         frames = np.unique(observations.frame)
         if frames.min() < 0 or frames.max() >= min(len(T_world_lidar), template.n_frames):
             raise ConfigError(f"observation frames {frames.min()}..{frames.max()} outside the poses/exposures")
@@ -285,25 +289,14 @@ class PhotoConsistencyResidual:
         return r, jac
 
     def sample_groups(self, tile_px: int) -> np.ndarray:
-        """Group id (K,) of every observation: one group per (frame, image tile of its pixel)."""
-        if tile_px < 1:
-            raise ConfigError(f"tile size must be >= 1 px, got {tile_px}")
-        n_tx = int(np.ceil(self.camera.width / tile_px)) + 1
-        tx = np.floor((self.obs.pixel[:, 0] + 0.5) / tile_px).astype(np.int64)
-        ty = np.floor((self.obs.pixel[:, 1] + 0.5) / tile_px).astype(np.int64)
-        keys = (self.obs.frame.astype(np.int64) * (n_tx * 10_000) + ty * n_tx + tx)
-        _, ids = np.unique(keys, return_inverse=True)
-        return ids.astype(np.int64)
+        """Group id (K,) of every observation: one group per world cell of edge ``group_cell_m``.
 
-    def space_groups(self, cell_m: float) -> np.ndarray:
-        """Group id (K,) of every observation: one group per world cell of edge ``cell_m`` (m).
-
-        All views of one Gaussian, and of its neighbours, share a group: their errors are
-        correlated through the Gaussian's position and the texture around it.
+        The block contract's grouping of correlated residuals (sandwich covariance). Here the
+        correlation is spatial in the world, not in the image: all views of one Gaussian, and of
+        its neighbours, share an error through the Gaussian's position and the texture around
+        it, so ``tile_px`` is not used.
         """
-        if cell_m <= 0:
-            raise ConfigError(f"cell size must be > 0 m, got {cell_m}")
-        cells = np.floor(self.template.means[self.obs.gaussian] / cell_m).astype(np.int64)
+        cells = np.floor(self.template.means[self.obs.gaussian] / self.group_cell_m).astype(np.int64)
         _, ids = np.unique(cells, axis=0, return_inverse=True)
         return ids.reshape(-1).astype(np.int64)
 
