@@ -1,0 +1,175 @@
+"""Edge alignment residual: LiDAR depth edges against image edges (lsq_calib.residuals.edge_alignment)."""
+import numpy as np
+import pytest
+
+from lsq_calib.camera import Camera
+from lsq_calib.errors import ConfigError
+from lsq_calib.geometry import se3_exp, se3_inverse
+from lsq_calib.residuals import EXTRINSIC
+from lsq_calib.residuals.edge_alignment import (
+    EdgeAlignmentResidual,
+    EdgeFrame,
+    edge_distance_field,
+    lidar_edge_points,
+)
+from lsq_calib.solver import ParameterBlock, SolverOptions, Term, solve
+
+# camera looking along the LiDAR's x axis (LiDAR x forward, y left, z up; camera x right, y down)
+R_CAM_LIDAR = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+T_TRUE = np.eye(4)
+T_TRUE[:3, :3] = R_CAM_LIDAR
+T_TRUE[:3, 3] = [0.05, -0.10, -0.20]
+CAMERA = Camera(fx=300.0, fy=300.0, cx=199.5, cy=149.5, width=400, height=300)
+WALL_X = 25.0
+# sheared panels facing the sensor: (x distance, y_min, y_max, z_min, z_max, shear), metres in the
+# LiDAR frame; a panel covers y_min + shear z <= y <= y_max + shear z (slanted sides, so edges
+# found along the rings also constrain pitch and roll)
+BOXES = [(6.0, 0.5, 2.0, -1.5, 0.8, 0.6), (9.0, -3.0, -1.2, -0.5, 2.0, -0.8), (13.0, -0.8, 0.9, 1.0, 3.0, 0.4),
+         (7.5, -1.0, 0.2, -2.0, -1.0, -1.0)]
+
+
+def _hit(origin: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Range along unit-ish rays ``d`` (N, 3) from ``origin`` to the first box or the wall; box id (-1: wall)."""
+    t_best = (WALL_X - origin[0]) / d[:, 0]
+    which = np.full(len(d), -1)
+    for k, (x, y0, y1, z0, z1, shear) in enumerate(BOXES):
+        t = (x - origin[0]) / d[:, 0]
+        p = origin + t[:, None] * d
+        y = p[:, 1] - shear * p[:, 2]
+        hit = (t > 0) & (t < t_best) & (y >= y0) & (y <= y1) & (p[:, 2] >= z0) & (p[:, 2] <= z1)
+        t_best = np.where(hit, t, t_best)
+        which = np.where(hit, k, which)
+    return t_best, which
+
+
+def _scan() -> np.ndarray:
+    az, el = np.meshgrid(np.radians(np.arange(-45, 45, 0.1)), np.radians(np.arange(-15, 15, 0.5)))
+    d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=-1).reshape(-1, 3)
+    t, _ = _hit(np.zeros(3), d)
+    return t[:, None] * d
+
+
+def _image() -> np.ndarray:
+    """Grey image of the scene seen by the camera at T_TRUE: each box its own grey, wall dark."""
+    u, v = np.meshgrid(np.arange(CAMERA.width) + 0.0, np.arange(CAMERA.height) + 0.0)
+    rays_cam = np.stack([(u - CAMERA.cx) / CAMERA.fx, (v - CAMERA.cy) / CAMERA.fy, np.ones_like(u)], -1).reshape(-1, 3)
+    T_lidar_cam = se3_inverse(T_TRUE)
+    d = rays_cam @ T_lidar_cam[:3, :3].T
+    _, which = _hit(T_lidar_cam[:3, 3], d)
+    grey = np.array([0.9, 0.7, 0.55, 0.8])
+    return np.where(which >= 0, grey[np.maximum(which, 0)], 0.15).reshape(CAMERA.height, CAMERA.width)
+
+
+@pytest.fixture(scope="module")
+def block() -> EdgeAlignmentResidual:
+    pts = lidar_edge_points(_scan())
+    return EdgeAlignmentResidual(CAMERA, [EdgeFrame(0, pts, edge_distance_field(_image(), 10.0))], 10.0)
+
+
+def test_edge_points_lie_on_the_panel_silhouettes():
+    pts = lidar_edge_points(_scan())
+    assert len(pts) > 100
+    # every point sits at a panel's distance (the near side of the jump, never the wall) and on
+    # its outline, to within the bin quantisation (half a 0.5 deg ring step: 0.005 x its distance); a ring crossing
+    # a panel's bottom or top obliquely gives outline points there too
+    xs = np.array([b[0] for b in BOXES])
+    k = np.argmin(np.abs(pts[:, :1] - xs[None, :]), axis=1)
+    assert np.all(np.abs(pts[:, 0] - xs[k]) < 0.02 * xs[k]), "an edge point lies on the wall"
+    found = np.zeros((len(BOXES), 2), dtype=bool)
+    for i, (x, y0, y1, z0, z1, shear) in enumerate(BOXES):
+        on = pts[k == i]
+        y = on[:, 1] - shear * on[:, 2]
+        side = np.minimum.reduce([np.abs(y - y0), np.abs(y - y1), np.abs(on[:, 2] - z0), np.abs(on[:, 2] - z1)])
+        assert np.all(side < 0.005 * x), f"panel {i}: {side.max():.3f} m off its outline"
+        found[i] = [np.any(np.abs(y - y0) < 0.005 * x), np.any(np.abs(y - y1) < 0.005 * x)]
+    assert found.all(), "each panel's left and right silhouettes are found"
+    # no edges where there is no data: an empty scan, and a single flat wall
+    assert lidar_edge_points(np.zeros((0, 3))).shape == (0, 3)
+    az = np.radians(np.arange(-30, 30, 0.1))
+    wall = np.stack([np.full_like(az, 10.0), 10.0 * np.tan(az), np.zeros_like(az)], axis=1)
+    assert len(lidar_edge_points(wall)) == 0
+
+
+def test_distance_field_is_zero_on_edges_and_clipped():
+    img = np.zeros((60, 80))
+    img[:, 40:] = 1.0
+    dist = edge_distance_field(img, max_px=8.0, smooth_sigma=0.0)
+    assert dist.shape == img.shape and dist.dtype == np.float32
+    assert dist[30, 39:41].min() == 0.0
+    assert dist[30, 0] == pytest.approx(8.0) and dist[30, 20] == pytest.approx(8.0)
+    assert 2.0 <= dist[30, 44] <= 5.0
+    assert np.all(edge_distance_field(np.full((20, 20), 0.5), 5.0) == 5.0)
+
+
+def test_residual_is_small_at_the_truth_and_grows_with_misalignment(block):
+    r0, _ = block.evaluate({EXTRINSIC: T_TRUE})
+    assert r0.shape == (block.n_residuals,)
+    assert np.median(r0) < 1.5
+    for xi in ([0.1, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, np.radians(1.0)], [0, 0, 0, np.radians(0.7), 0, 0]):
+        r, _ = block.evaluate({EXTRINSIC: se3_exp(np.array(xi)) @ T_TRUE})
+        assert np.mean(r) > 1.2 * np.mean(r0), xi
+
+
+def test_jacobian_matches_finite_differences(block):
+    # on a linear field bilinear interpolation and central differences are exact, so the chain
+    # rule (field gradient x projection x pose) is checked to rounding
+    u, v = np.meshgrid(np.arange(CAMERA.width, dtype=float), np.arange(CAMERA.height, dtype=float))
+    field = 50.0 + 0.03 * u - 0.05 * v
+    linear = EdgeAlignmentResidual(CAMERA, [EdgeFrame(0, block.frames[0].points_lidar, field)], 100.0)
+    T = se3_exp(np.array([0.02, -0.01, 0.03, 0.004, -0.003, 0.005])) @ T_TRUE
+    r, J = linear.evaluate({EXTRINSIC: T}, True, {EXTRINSIC})
+    J = J[EXTRINSIC]
+    assert J.shape == (block.n_residuals, 6)
+    h = 1e-6
+    num = np.zeros_like(J)
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = h
+        rp, _ = linear.evaluate({EXTRINSIC: se3_exp(d) @ T})
+        rm, _ = linear.evaluate({EXTRINSIC: se3_exp(-d) @ T})
+        num[:, k] = (rp - rm) / (2 * h)
+    assert np.abs(J).max() > 1.0
+    np.testing.assert_allclose(J, num, rtol=1e-4, atol=1e-4)
+
+
+def test_points_leaving_the_image_read_the_clip_value_with_zero_jacobian(block):
+    T = se3_exp(np.array([0.0, 0.0, 0.0, 0.0, np.radians(60.0), 0.0])) @ T_TRUE
+    r, J = block.evaluate({EXTRINSIC: T}, True, {EXTRINSIC})
+    outside = r == block.max_px
+    assert outside.sum() > 0
+    assert np.all(J[EXTRINSIC][outside] == 0.0)
+
+
+def test_lm_aligns_the_edges_from_one_frame(block):
+    """From 0.8 deg / 3 cm the edges line up again: the mean point-to-edge distance falls to its
+    value at the truth. One frame of panels 6-13 m away does not separate a pitch from a vertical
+    shift (1 deg ~ 15 cm at 9 m) and points may slide along their edges, so the pose itself is
+    not asserted: the calibration gets it from many frames and the photo-consistency term."""
+    rng = np.random.default_rng(3)
+    r_true, _ = block.evaluate({EXTRINSIC: T_TRUE})
+    for _ in range(3):
+        axis = rng.normal(size=3)
+        xi = np.concatenate([rng.normal(size=3) * 0.02, np.radians(0.8) * axis / np.linalg.norm(axis)])
+        T0 = se3_exp(xi) @ T_TRUE
+        res = solve([Term(block, weight=0.5, loss="huber", f_scale=2.0)], {EXTRINSIC: ParameterBlock.se3(EXTRINSIC, T0)},
+                    [EXTRINSIC], SolverOptions(max_iterations=50))
+        r0, _ = block.evaluate({EXTRINSIC: T0})
+        r, _ = block.evaluate({EXTRINSIC: res.values[EXTRINSIC]})
+        assert np.mean(r0) > 1.5 * np.mean(r_true)
+        assert np.mean(r) <= 1.05 * np.mean(r_true)
+
+
+def test_bad_inputs_are_refused():
+    pts = lidar_edge_points(_scan())
+    with pytest.raises(ConfigError, match="does not match"):
+        EdgeAlignmentResidual(CAMERA, [EdgeFrame(0, pts, np.zeros((10, 10), np.float32))], 10.0)
+    with pytest.raises(ConfigError, match="at least one"):
+        EdgeAlignmentResidual(CAMERA, [EdgeFrame(0, np.zeros((0, 3)), np.zeros((300, 400), np.float32))], 10.0)
+
+
+def test_sample_groups_are_frames(block):
+    two = EdgeAlignmentResidual(CAMERA, [block.frames[0], EdgeFrame(5, block.frames[0].points_lidar,
+                                                                     block.frames[0].distance)], 10.0)
+    g = two.sample_groups(32)
+    n = len(block.frames[0].points_lidar)
+    assert g.shape == (2 * n,) and set(g[:n]) == {0} and set(g[n:]) == {1}
