@@ -39,11 +39,13 @@ from typing import Callable
 import cv2
 import numpy as np
 
+from .camera import Camera
 from .covariance import EigenReport, block_covariance, eigen_report
 from .datasets.base import Sequence
 from .errors import ConfigError, DegenerateError
 from .geometry import rotation_angle_deg, se3_inverse
 from .metrics import CalibrationError, calibration_error
+from .mapping import surface_thickness
 from .proxy import GaussianProxy, ProxyConfig, build_proxy
 from .render import RenderConfig
 from .residuals import (
@@ -61,6 +63,14 @@ from .residuals import (
     SparseDepthResidual,
     proxy_from_values,
     proxy_values,
+)
+from .residuals.edge_alignment import (
+    EdgeAlignmentResidual,
+    EdgeFrame,
+    canny_edges,
+    distance_field,
+    lidar_edge_points,
+    points_in_view,
 )
 from .residuals.photo_consistency import fitted_colors, select_observations
 from .sampling import (
@@ -98,10 +108,15 @@ class CalibrationConfig:
         (intensity per pixel) below which a Gaussian carries no signal.
     consistency_edge_window_px : views whose rendered depth varies by more than the soft mask's
         margin over this window (pixels of the level) are dropped: occluding contours, where the
-        image mixes foreground and background differently in each frame. Off (0) by default:
-        the contours carry most of the translation signal. Measured on the synthetic default from
-        2 deg / 0.2 m: with a 5 px window E_r 0.03-0.13 deg but E_t 2.4-19 cm (one start kept
-        19 cm); without it E_r 0.09-0.11 deg and E_t 0.6-0.7 cm on the two starts measured.
+        image mixes foreground and background differently in each frame and where a Gaussian a
+        little off the true silhouette reads the wrong side. ``None`` (default): decided from the
+        map, :attr:`contour_window_auto_px` when its median local thickness
+        (:func:`lsq_calib.mapping.surface_thickness`) exceeds :attr:`sharp_map_thickness_m`, else 0.
+        Measured from 2 deg / 0.2 m (with the edge term, weight 100): on the real KITTI sample
+        (map 1.5 cm thick) contours kept walked to 1.6 deg, dropped (5 px) gave 0.19 deg / 1.1 cm;
+        on the noise-free synthetic default (map < 1 mm thick) kept 0.12 deg / 2.5 cm, dropped
+        0.13 deg / 7.6 cm (there the contours carry the translation).
+    contour_window_auto_px, sharp_map_thickness_m : the automatic rule above (px of the level, m).
     photometric_pixels, depth_pixels, reprojection_pixels : samples per frame and level.
     reprojection_offsets : frame offsets ``s`` of the reprojection pairs ``(t, t+s)``.
     sigma_intensity : expected photometric noise, intensity units (images in [0, 1]).
@@ -127,6 +142,24 @@ class CalibrationConfig:
         consistency term is diagonal plus the exposures, an arrow matrix solved exactly) or
         ``"cgnr"`` (matrix-free CG over extrinsic + appearance; 4x faster than Schur with the
         rendered photometric term, whose colours are coupled).
+    edge_alignment : the LiDAR depth edges of each frame's own scan against the image's Canny
+        edges (:mod:`lsq_calib.residuals.edge_alignment`), in the appearance + extrinsic stages.
+        Photo-consistency alone barely sees a roll about the direction of travel (the rig moves
+        along its optical axis); on the real KITTI sample runs without it walked 0.7-4 deg in roll.
+    sigma_edge_px : expected point-to-edge distance noise, pixels of the level.
+    edge_max_px : the distance field's clip, pixels of the level (its capture range). The edges
+        are always those of the full-resolution image; at a coarser level the clip, the field's
+        blur and sigma are widened by ``1 / scale`` (measured at the truth with a 40 px clip and
+        4 px blur at full resolution: one convex basin over +-3 deg on every axis, minimum at the
+        truth on the KITTI sample and the synthetic default).
+    weight_edge : lambda of the edge term. 100 by default: the photo-consistency residuals are
+        strongly correlated (their sandwich covariance is hundreds of times the plain one on the
+        KITTI sample), so at equal per-residual weights they outvote the edges, and on real data
+        their rotation is biased (cost profiles at the truth on the KITTI sample: the consistency
+        cost still falls 2 deg away in roll while the edge cost has its minimum within 0.1 deg
+        of the truth on every axis). Measured from 2 deg / 0.2 m: KITTI sample 0.19 deg / 1.1 cm
+        (weight 100, contours dropped; without edges 4.2 deg / 17 cm); synthetic default
+        0.12 deg / 2.5 cm (weight 100), 0.15 deg / 6.1 cm (1000), 0.11 deg / 1.5 cm (no edges).
     covariance_method : ``"sandwich"`` (frames and image tiles as independent groups) or ``"plain"``.
     covariance_tile_px : tile edge of the sandwich groups of rendered terms, pixels of the finest level.
     covariance_cell_m : edge of the world cells that group the photo-consistency observations
@@ -153,7 +186,9 @@ class CalibrationConfig:
     consistency_gaussians: int = 20000
     consistency_min_views: int = 3
     consistency_min_gradient: float = 0.02
-    consistency_edge_window_px: int = 0
+    consistency_edge_window_px: int | None = None
+    contour_window_auto_px: int = 5
+    sharp_map_thickness_m: float = 0.005
     photometric_pixels: int = 3000
     depth_pixels: int = 2000
     reprojection_pixels: int = 1500
@@ -171,6 +206,10 @@ class CalibrationConfig:
     dense_depth: bool = True
     soft_mask: bool = True
     reprojection: bool = False
+    edge_alignment: bool = True
+    sigma_edge_px: float = 2.0
+    edge_max_px: float = 10.0
+    weight_edge: float = 100.0
     appearance_prefit_iterations: int = 0
     min_diagonal: float = 1.0
     geometry_initial_lambda: float = 10.0
@@ -194,6 +233,8 @@ class CalibrationConfig:
             raise ConfigError(f"appearance_solver must be 'cgnr' or 'schur', got {self.appearance_solver!r}")
         if self.covariance_method not in ("sandwich", "plain"):
             raise ConfigError(f"covariance_method must be 'sandwich' or 'plain', got {self.covariance_method!r}")
+        if not (self.sigma_edge_px > 0 and self.edge_max_px > 0 and self.weight_edge >= 0):
+            raise ConfigError("sigma_edge_px > 0, edge_max_px > 0 and weight_edge >= 0 are required")
         if self.max_rounds < 1 or self.max_frames < 2:
             raise ConfigError("max_rounds >= 1 and max_frames >= 2 are required")
 
@@ -205,6 +246,8 @@ class CalibrationConfig:
         names.append("photometric")
         if self.reprojection:
             names.append("reprojection")
+        if self.edge_alignment:
+            names.append("edge_alignment")
         return tuple(names)
 
 
@@ -301,6 +344,7 @@ class _Problem:
     def __init__(self, sequence: Sequence, T_world_lidar: np.ndarray, frames: np.ndarray,
                  grays: dict[int, np.ndarray], scans: dict[int, np.ndarray], map_world: np.ndarray,
                  config: CalibrationConfig, scale: float, rng: np.random.Generator) -> None:
+        self.scale = float(scale)
         self.camera = sequence.camera.scaled(scale)
         self.T_world_lidar = T_world_lidar
         self.frames = frames
@@ -410,6 +454,12 @@ def calibrate(
     say("building the Gaussian proxy")
     t = time.perf_counter()
     proxy = build_proxy(sequence, T_world_lidar, T_init, config.proxy)
+    if config.consistency_edge_window_px is None:
+        thickness = surface_thickness(proxy.means, config.proxy.neighbours)
+        window = config.contour_window_auto_px if thickness > config.sharp_map_thickness_m else 0
+        log.info("map surfaces %.1f mm thick (median): contour views %s", 1e3 * thickness,
+                 f"dropped ({window} px window)" if window else "kept")
+        config = replace(config, consistency_edge_window_px=window)  # the result records the choice
     timings["proxy"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -418,6 +468,8 @@ def calibrate(
     grays = {i: _gray(sequence.image(i)) for i in image_frames}
     scans = {int(i): sequence.scan(int(i)) for i in frames}
     map_world = proxy.means  # the accumulated, voxelised static map
+    # edge alignment: the scans' depth edges and the images' Canny edges, both at full resolution
+    edges = ({t: (lidar_edge_points(scans[t]), canny_edges(grays[t])) for t in scans} if config.edge_alignment else {})
     timings["data"] = time.perf_counter() - t
 
     values: dict[str, np.ndarray] = proxy_values(proxy)
@@ -439,7 +491,7 @@ def calibrate(
         tol_r, tol_t = config.tol_rotation_deg * finest / scale, config.tol_translation_m * finest / scale
         # one set of pixel samples per level for the rendered terms: a new draw each round let
         # colours seen by few samples drift and made each round's first cost jump
-        level_terms = _level_image_terms(problem, proxy, config)
+        level_terms = _level_image_terms(problem, proxy, config, sequence.camera, edges, blocks[EXTRINSIC].value)
         if config.appearance_prefit_iterations > 0:
             # fit the appearance to this level's samples before the extrinsic may move
             say(f"appearance (scale {scale:g})")
@@ -572,10 +624,31 @@ def _depth_terms(problem: _Problem, proxy: GaussianProxy, T_cam_lidar: np.ndarra
     return terms
 
 
-def _level_image_terms(problem: _Problem, proxy: GaussianProxy, config: CalibrationConfig) -> list[Term]:
-    """Terms whose pixel samples are drawn once per level: rendered photometric, reprojection."""
+def _level_image_terms(problem: _Problem, proxy: GaussianProxy, config: CalibrationConfig, full_camera: Camera,
+                       edges: dict[int, tuple[np.ndarray, np.ndarray]], T_cam_lidar: np.ndarray) -> list[Term]:
+    """Terms whose samples are fixed for a level: rendered photometric, reprojection, edge alignment.
+
+    The edge term works on the full-resolution camera and edges at every level, its clip, blur and
+    sigma widened by ``1 / scale`` (so in pixels of the level they are the configured ones), with
+    the LiDAR edge points near the camera's view under the level's starting extrinsic.
+    """
     w = 1.0 / config.sigma_intensity
     terms = []
+    if config.edge_alignment and config.weight_edge > 0:
+        widen = 1.0 / problem.scale
+        max_px = config.edge_max_px * widen
+        frames = []
+        for t in (int(t) for t in problem.frames):
+            if t not in edges:
+                continue
+            points, image_edges = edges[t]
+            points = points_in_view(full_camera, T_cam_lidar, points)
+            if len(points):
+                frames.append(EdgeFrame(t, points, distance_field(image_edges, max_px, smooth_sigma=widen)))
+        if frames:
+            terms.append(Term(EdgeAlignmentResidual(full_camera, frames, max_px),
+                              weight=np.sqrt(config.weight_edge) / (config.sigma_edge_px * widen), loss=config.loss,
+                              f_scale=config.f_scale, name="edge_alignment"))
     if config.photometric == "rendered":
         terms.append(Term(PhotometricResidual(proxy, problem.camera, problem.T_world_lidar,
                                               problem.photometric_samples(), config.render),

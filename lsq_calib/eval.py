@@ -59,6 +59,7 @@ ABLATIONS: dict[str, dict[str, bool]] = {
     "no-dense-depth": {"dense_depth": False},
     "no-soft-mask": {"soft_mask": False},
     "no-reprojection": {"reprojection": False},
+    "no-edges": {"edge_alignment": False},
 }
 
 DATASET_KINDS = ("synthetic", "kitti", "kitti-raw", "folder")
@@ -856,7 +857,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"calibration variant, repeatable, or 'all': {', '.join(ABLATIONS)} "
                         "(full: every term with gradient decoupling; base: no decoupling and no dense depth, "
                         "the paper's Base; no-decoupling: one joint LM; no-dense-depth; no-soft-mask: dense "
-                        "depth without the volumetric soft mask; no-reprojection); default: full")
+                        "depth without the volumetric soft mask; no-reprojection; no-edges: no edge alignment); "
+                        "default: full")
     p.add_argument("--config", type=Path, default=None,
                    help="YAML/JSON file with sections calibration (CalibrationConfig fields), proxy, render, "
                         "odometry, synthetic (fields of those settings; synthetic applies to every preset)")

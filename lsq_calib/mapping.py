@@ -49,3 +49,26 @@ def accumulate_scans(
     if voxel_size and len(world):
         world = voxel_downsample(world, voxel_size)
     return world
+
+
+def surface_thickness(points: np.ndarray, neighbours: int = 16) -> float:
+    """Median local thickness of a map (m): ``sqrt`` of the smallest eigenvalue of each point's
+    k-nearest-neighbour covariance, the spread across the surface through the point.
+
+    A map of noise-free returns under exact poses is a few micrometres thick; one scan of a real
+    LiDAR (HDL-64E on the KITTI sample) already about 2 cm; blur from pose errors adds to it.
+
+    Parameters
+    ----------
+    points : (K, 3) map points (e.g. voxel centroids), m.
+    neighbours : k of the neighbourhoods.
+    """
+    import open3d as o3d
+
+    points = np.asarray(points, dtype=float)
+    if len(points) <= neighbours:
+        return float("nan")
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    pcd.estimate_covariances(o3d.geometry.KDTreeSearchParamKNN(knn=int(neighbours)))
+    smallest = np.linalg.eigvalsh(np.asarray(pcd.covariances))[:, 0]
+    return float(np.median(np.sqrt(np.clip(smallest, 0.0, None))))

@@ -37,12 +37,14 @@ ABLATIONS: dict[str, str] = {
     "no-dense-depth": "dense_depth",
     "no-soft-mask": "soft_mask",
     "no-reprojection": "reprojection",
+    "no-edges": "edge_alignment",
 }
 ABLATION_HELP = (
     "comma list of components to switch off (the paper's ablations): no-decoupling (one joint LM "
     "over geometry, appearance and extrinsic instead of the block-coordinate schedule), "
     "no-dense-depth (sparse LiDAR depth only), no-soft-mask (dense depth without the volumetric "
-    "soft mask), no-reprojection (no multi-frame reprojection term)"
+    "soft mask), no-reprojection (no multi-frame reprojection term), no-edges (no LiDAR-to-image "
+    "edge alignment term)"
 )
 
 #: frame ids of the LiDAR and camera in ``ros2_static_transform.txt``

@@ -44,7 +44,7 @@ def test_result_contract(tiny) -> None:
     assert all(len(s.cost_history) == s.n_iterations + 1 or len(s.cost_history) >= 1 for s in res.stages)
     assert {"proxy", "optimisation", "covariance", "total"} <= set(res.timings_s)
     assert seen and any("appearance" in text for text in seen)
-    assert res.active_terms == ("sparse_depth", "dense_depth", "photometric")
+    assert res.active_terms == ("sparse_depth", "dense_depth", "photometric", "edge_alignment")
     with pytest.raises(FrozenInstanceError):
         res.converged = True  # type: ignore[misc]
 
@@ -76,16 +76,26 @@ def test_dense_depth_and_soft_mask_switches_change_the_geometry_stage(tiny) -> N
     assert set(geo[0][0].term_costs) == set(geo[1][0].term_costs) == {"sparse_depth"}
     assert set(geo[0][1].term_costs) == set(geo[2][1].term_costs) == {"sparse_depth", "dense_depth"}
     assert set(geo[1][1].term_costs) == {"sparse_depth"}
-    assert no_dense.active_terms == ("sparse_depth", "photometric")
-    assert no_mask.active_terms == ("sparse_depth", "dense_depth (no soft mask)", "photometric")
+    assert no_dense.active_terms == ("sparse_depth", "photometric", "edge_alignment")
+    assert no_mask.active_terms == ("sparse_depth", "dense_depth (no soft mask)", "photometric", "edge_alignment")
 
 
 def test_reprojection_switch_adds_its_term(tiny) -> None:
     seq, config, T_init = tiny
     res = C.calibrate(seq, replace(config, reprojection=True, reprojection_pixels=200), T_init)
-    assert res.active_terms[-1] == "reprojection"
+    assert "reprojection" in res.active_terms
     plain = C.calibrate(seq, config, T_init)
     assert res.stages[-1].initial_cost > plain.stages[-1].initial_cost  # the extra term adds cost
+
+
+def test_edge_switch_adds_or_removes_its_term(tiny) -> None:
+    seq, config, T_init = tiny
+    with_edges = C.calibrate(seq, config, T_init)
+    without = C.calibrate(seq, replace(config, edge_alignment=False), T_init)
+    image_stage = [s for s in with_edges.stages if s.stage == "appearance+extrinsic"][-1]
+    assert "edge_alignment" in image_stage.term_costs and image_stage.term_costs["edge_alignment"] > 0
+    assert all("edge_alignment" not in s.term_costs for s in without.stages)
+    assert "edge_alignment" not in without.active_terms
 
 
 @pytest.mark.slow

@@ -54,6 +54,9 @@ def test_config_rejects_bad_values() -> None:
         C.CalibrationConfig(appearance_solver="magic")
     with pytest.raises(ConfigError):
         C.CalibrationConfig(photometric="magic")
-    assert replace(C.CalibrationConfig(), dense_depth=False).active_terms == ("sparse_depth", "photometric")
-    assert replace(C.CalibrationConfig(), reprojection=True).active_terms == (
+    assert replace(C.CalibrationConfig(), dense_depth=False).active_terms == (
+        "sparse_depth", "photometric", "edge_alignment")
+    assert replace(C.CalibrationConfig(), reprojection=True, edge_alignment=False).active_terms == (
         "sparse_depth", "dense_depth", "photometric", "reprojection")
+    with pytest.raises(ConfigError):
+        C.CalibrationConfig(sigma_edge_px=0.0)

@@ -7,7 +7,9 @@ distance field of the image's edges::
     r_i = D_t(pi(T_cam_lidar p_i))        pixels of the level
 
 ``D_t`` is the Euclidean distance (px) to the nearest Canny edge of image ``t``, clipped at
-``max_px`` and lightly smoothed so its gradient is defined. It is a point-to-edge distance, so
+``max_px`` and smoothed so its gradient is defined. The calibration keeps the full-resolution
+edges at every pyramid level and widens the clip and the blur by ``1 / scale`` instead (Canny on
+a quarter-resolution KITTI image, 310 x 94, misled the coarse level). It is a point-to-edge distance, so
 a Gauss-Newton step behaves like point-to-line ICP. A point that leaves the image reads the
 clip value with a zero Jacobian (the residual count stays fixed within a solve).
 
@@ -118,22 +120,9 @@ def lidar_edge_points(
     return np.concatenate(out) if out else np.zeros((0, 3))
 
 
-def edge_distance_field(gray: np.ndarray, max_px: float, canny_low: float = 40.0, canny_high: float = 120.0,
-                        blur_sigma: float = 1.0, smooth_sigma: float = 1.0) -> np.ndarray:
-    """Distance (px) to the nearest Canny edge of a grey image, clipped at ``max_px``, smoothed.
-
-    Parameters
-    ----------
-    gray : (H, W) image, float in [0, 1] or uint8.
-    max_px : clip distance, pixels; beyond it a point carries no pull.
-    canny_low, canny_high : Canny thresholds on the 8-bit image.
-    blur_sigma : Gaussian blur (px) before Canny.
-    smooth_sigma : Gaussian blur (px) of the distance field (its gradient is then defined).
-
-    Returns
-    -------
-    (H, W) float32 distances, pixels.
-    """
+def canny_edges(gray: np.ndarray, canny_low: float = 40.0, canny_high: float = 120.0,
+                blur_sigma: float = 1.0) -> np.ndarray:
+    """(H, W) bool Canny edges of a grey image (float in [0, 1] or uint8; 8-bit thresholds)."""
     import cv2
 
     g = np.asarray(gray)
@@ -141,14 +130,38 @@ def edge_distance_field(gray: np.ndarray, max_px: float, canny_low: float = 40.0
         g = np.clip(np.rint(np.asarray(g, dtype=float) * 255.0), 0, 255).astype(np.uint8)
     if blur_sigma > 0:
         g = cv2.GaussianBlur(g, (0, 0), blur_sigma)
-    edges = cv2.Canny(g, canny_low, canny_high) > 0
+    return cv2.Canny(g, canny_low, canny_high) > 0
+
+
+def distance_field(edges: np.ndarray, max_px: float, smooth_sigma: float = 1.0) -> np.ndarray:
+    """Distance (px) to the nearest edge pixel, clipped at ``max_px``, Gaussian-smoothed.
+
+    Parameters
+    ----------
+    edges : (H, W) bool edge mask.
+    max_px : clip distance, pixels; beyond it a point carries no pull.
+    smooth_sigma : Gaussian blur (px) of the field: its gradient is then defined, and a wider
+        blur widens the basin (coarse pyramid levels).
+
+    Returns
+    -------
+    (H, W) float32 distances, pixels.
+    """
+    import cv2
+
+    edges = np.asarray(edges, dtype=bool)
     if not edges.any():
-        return np.full(g.shape, float(max_px), dtype=np.float32)
+        return np.full(edges.shape, float(max_px), dtype=np.float32)
     dist = cv2.distanceTransform((~edges).astype(np.uint8), cv2.DIST_L2, 5)
     dist = np.minimum(dist, float(max_px)).astype(np.float32)
     if smooth_sigma > 0:
         dist = cv2.GaussianBlur(dist, (0, 0), smooth_sigma)
     return dist
+
+
+def edge_distance_field(gray: np.ndarray, max_px: float, smooth_sigma: float = 1.0) -> np.ndarray:
+    """:func:`distance_field` of the :func:`canny_edges` of a grey image (H, W) -> (H, W) float32 px."""
+    return distance_field(canny_edges(gray), max_px, smooth_sigma)
 
 
 def points_in_view(camera: Camera, T_cam_lidar: np.ndarray, points_lidar: np.ndarray,
