@@ -163,7 +163,8 @@ class CalibrationConfig:
     covariance_method : ``"sandwich"`` (frames and image tiles as independent groups) or ``"plain"``.
     covariance_tile_px : tile edge of the sandwich groups of rendered terms, pixels of the finest level.
     covariance_cell_m : edge of the world cells that group the photo-consistency observations
-        for the sandwich (all views of the Gaussians in a cell are one group), m.
+        and the edge points for the sandwich (all views of the Gaussians in a cell, all frames'
+        edge points in a cell, are one group), m.
     geometry_refit_deg : the geometry stage runs again only when the extrinsic rotation moved by
         more than this since the last geometry fit (the depth residuals see only the rotation;
         always at the first round of the first level). With 0.5 deg, 2 rounds and 20 iterations
@@ -644,9 +645,10 @@ def _level_image_terms(problem: _Problem, proxy: GaussianProxy, config: Calibrat
             points, image_edges = edges[t]
             points = points_in_view(full_camera, T_cam_lidar, points)
             if len(points):
-                frames.append(EdgeFrame(t, points, distance_field(image_edges, max_px, smooth_sigma=widen)))
+                frames.append(EdgeFrame(t, points, distance_field(image_edges, max_px, smooth_sigma=widen),
+                                        problem.T_world_lidar[t]))
         if frames:
-            terms.append(Term(EdgeAlignmentResidual(full_camera, frames, max_px),
+            terms.append(Term(EdgeAlignmentResidual(full_camera, frames, max_px, group_cell_m=config.covariance_cell_m),
                               weight=np.sqrt(config.weight_edge) / (config.sigma_edge_px * widen), loss=config.loss,
                               f_scale=config.f_scale, name="edge_alignment"))
     if config.photometric == "rendered":

@@ -167,9 +167,16 @@ def test_bad_inputs_are_refused():
         EdgeAlignmentResidual(CAMERA, [EdgeFrame(0, np.zeros((0, 3)), np.zeros((300, 400), np.float32))], 10.0)
 
 
-def test_sample_groups_are_frames(block):
-    two = EdgeAlignmentResidual(CAMERA, [block.frames[0], EdgeFrame(5, block.frames[0].points_lidar,
-                                                                     block.frames[0].distance)], 10.0)
-    g = two.sample_groups(32)
-    n = len(block.frames[0].points_lidar)
-    assert g.shape == (2 * n,) and set(g[:n]) == {0} and set(g[n:]) == {1}
+def test_sample_groups_are_world_cells(block):
+    pts = block.frames[0].points_lidar
+    T_far = np.eye(4)
+    T_far[:3, 3] = [100.0, 0.0, 0.0]
+    # the same points seen from the same pose in two frames share groups; from 100 m away not
+    same = EdgeAlignmentResidual(CAMERA, [block.frames[0], EdgeFrame(5, pts, block.frames[0].distance)], 10.0)
+    far = EdgeAlignmentResidual(CAMERA, [block.frames[0], EdgeFrame(5, pts, block.frames[0].distance, T_far)], 10.0)
+    n = len(pts)
+    g = same.sample_groups(32)
+    assert g.shape == (2 * n,) and np.array_equal(g[:n], g[n:])
+    assert 1 < len(np.unique(g[:n])) < n  # 2 m cells: several points per cell, several cells
+    h = far.sample_groups(32)
+    assert not set(h[:n]) & set(h[n:])

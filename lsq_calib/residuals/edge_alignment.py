@@ -27,7 +27,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from collections.abc import Set as AbstractSet
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -180,11 +180,13 @@ def points_in_view(camera: Camera, T_cam_lidar: np.ndarray, points_lidar: np.nda
 
 @dataclass(frozen=True)
 class EdgeFrame:
-    """One frame's edge data: LiDAR edge points (E, 3) in metres and the image's distance field."""
+    """One frame's edge data: LiDAR edge points (E, 3) in metres, the image's distance field
+    (H, W) in pixels, and the frame's LiDAR pose (4, 4) (only to group the points by world cell)."""
 
     frame: int
     points_lidar: np.ndarray
     distance: np.ndarray
+    T_world_lidar: np.ndarray = field(default_factory=lambda: np.eye(4))
 
 
 class EdgeAlignmentResidual:
@@ -195,13 +197,14 @@ class EdgeAlignmentResidual:
     camera : the level's (undistorted) camera; the distance fields must have its size.
     frames : per-frame :class:`EdgeFrame` data.
     max_px : the fields' clip value, read by points outside the image.
+    group_cell_m : edge of the world cells that group correlated points (:meth:`sample_groups`), m.
 
     ``parameter_names = ("T_cam_lidar",)``.
     """
 
     parameter_names = (EXTRINSIC,)
 
-    def __init__(self, camera: Camera, frames: Sequence[EdgeFrame], max_px: float) -> None:
+    def __init__(self, camera: Camera, frames: Sequence[EdgeFrame], max_px: float, group_cell_m: float = 2.0) -> None:
         if camera.has_distortion:
             raise ConfigError("residual blocks need an undistorted camera")
         if not frames or sum(len(f.points_lidar) for f in frames) == 0:
@@ -210,6 +213,9 @@ class EdgeAlignmentResidual:
             if f.distance.shape != (camera.height, camera.width):
                 raise ConfigError(f"frame {f.frame}: distance field {f.distance.shape} does not match the camera "
                                   f"({camera.height}, {camera.width})")
+        if not group_cell_m > 0:
+            raise ConfigError(f"group_cell_m must be > 0 m, got {group_cell_m}")
+        self.group_cell_m = float(group_cell_m)
         self.camera = camera
         self.frames = list(frames)
         self.max_px = float(max_px)
@@ -249,9 +255,15 @@ class EdgeAlignmentResidual:
         return r_all, ({EXTRINSIC: np.concatenate(J_parts)} if need_J else {})
 
     def sample_groups(self, tile_px: int) -> np.ndarray:
-        """Group id per residual for the sandwich covariance: one group per frame.
+        """Group id per residual for the sandwich covariance: one group per world cell of edge
+        ``group_cell_m`` (``tile_px`` is not used).
 
-        The points of one frame share that image's edge errors (blur, the Canny thresholds, the
-        ring pattern); frames are treated as independent.
+        Consecutive frames see the same contour with the same error (its Canny position, the
+        beam pattern on it), so the points of one physical edge in every frame form one group,
+        as the photo-consistency views of one place do.
         """
-        return np.concatenate([np.full(len(f.points_lidar), k, dtype=np.int64) for k, f in enumerate(self.frames)])
+        p_world = np.concatenate([transform_points(np.asarray(f.T_world_lidar, dtype=float), f.points_lidar)
+                                  for f in self.frames])
+        cells = np.floor(p_world / self.group_cell_m).astype(np.int64)
+        _, ids = np.unique(cells, axis=0, return_inverse=True)
+        return ids.reshape(-1).astype(np.int64)
