@@ -100,7 +100,7 @@ def test_edge_switch_adds_or_removes_its_term(tiny) -> None:
 
 @pytest.mark.slow
 def test_synthetic_default_converges_from_2_deg_20_cm() -> None:
-    """Five seeded starts at exactly 2 deg / 0.2 m on the synthetic default (3-5 minutes each).
+    """Five seeded starts at exactly 2 deg / 0.2 m on the synthetic default (6-13 minutes each here).
 
     Guards the level reached (README "Calibration results"): every run must cut the rotation
     error at least fourfold and not worsen the translation, and the median run must end within
