@@ -119,13 +119,14 @@ def stack_labelled(images: list[np.ndarray], labels: list[str]) -> np.ndarray:
 
 # ------------------------------------------------------------------------------ edge views
 def image_edges(image_rgb: np.ndarray, low: float = 40.0, high: float = 120.0, blur_sigma: float = 1.0) -> np.ndarray:
-    """(H, W) bool Canny edges of the grey image (8-bit gradient thresholds ``low``, ``high``)."""
+    """(H, W) bool Canny edges of the grey image (8-bit gradient thresholds ``low``, ``high``);
+    the same edges the calibration's edge-alignment term uses."""
     import cv2
 
+    from .residuals.edge_alignment import canny_edges
+
     gray = cv2.cvtColor(np.asarray(image_rgb, dtype=np.uint8), cv2.COLOR_RGB2GRAY)
-    if blur_sigma > 0:
-        gray = cv2.GaussianBlur(gray, (0, 0), blur_sigma)
-    return cv2.Canny(gray, low, high) > 0
+    return canny_edges(gray, low, high, blur_sigma)
 
 
 def zbuffer_depth_image(camera: Camera, T_cam_world: np.ndarray, p_world: np.ndarray, fill_px: int = 2,
