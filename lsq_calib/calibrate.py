@@ -160,7 +160,8 @@ class CalibrationConfig:
         of the truth on every axis). Measured from 2 deg / 0.2 m: KITTI sample 0.19 deg / 1.1 cm
         (weight 100, contours dropped; without edges 4.2 deg / 17 cm); synthetic default
         0.12 deg / 2.5 cm (weight 100), 0.15 deg / 6.1 cm (1000), 0.11 deg / 1.5 cm (no edges).
-    covariance_method : ``"sandwich"`` (frames and image tiles as independent groups) or ``"plain"``.
+    covariance_method : ``"sandwich"`` (each term's groups of correlated residuals, see
+        ``covariance_cell_m`` and ``covariance_tile_px``, taken as independent) or ``"plain"``.
     covariance_tile_px : tile edge of the sandwich groups of rendered terms, pixels of the finest level.
     covariance_cell_m : edge of the world cells that group the photo-consistency observations
         and the edge points for the sandwich (all views of the Gaussians in a cell, all frames'
@@ -701,8 +702,9 @@ def _round_image_terms(problem: _Problem, proxy: GaussianProxy, blocks: dict[str
 
 
 def _covariance_groups(terms: list[Term], result: SolveResult, config: CalibrationConfig) -> np.ndarray:
-    """Independent groups of the residual rows for the sandwich: world cells for the
-    photo-consistency term, (frame, image tile) for the rendered terms."""
+    """Independent groups of the residual rows for the sandwich, each term's own
+    ``sample_groups``: world cells for photo-consistency and edge alignment, (frame, image tile)
+    for the rendered terms."""
     m = result.residuals.size
     groups = np.zeros(m, dtype=np.int64)
     offset = 0

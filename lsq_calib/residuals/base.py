@@ -126,6 +126,17 @@ def proxy_from_values(template: GaussianProxy, values: Mapping[str, np.ndarray])
     return replace(template, **changes) if changes else template
 
 
+def world_cell_groups(points_world: np.ndarray, cell_m: float) -> np.ndarray:
+    """Group id (K,) of each world point (K, 3): one group per cubic cell of edge ``cell_m`` (m).
+
+    The sandwich covariance's grouping of residuals whose errors are correlated in space (views
+    of one place, one contour seen in consecutive frames).
+    """
+    cells = np.floor(np.asarray(points_world, dtype=float) / cell_m).astype(np.int64)
+    _, ids = np.unique(cells, axis=0, return_inverse=True)
+    return ids.reshape(-1).astype(np.int64)
+
+
 def split_param_jacobian(
     J: sp.spmatrix | sp.sparray, slices: Mapping[str, slice], names: Iterable[str]
 ) -> dict[str, sp.csr_matrix]:

@@ -35,7 +35,7 @@ from ..camera import Camera
 from ..errors import ConfigError
 from ..geometry import transform_points
 from ..sampling import sample_image
-from .base import EXTRINSIC
+from .base import EXTRINSIC, world_cell_groups
 
 
 def lidar_edge_points(
@@ -264,6 +264,4 @@ class EdgeAlignmentResidual:
         """
         p_world = np.concatenate([transform_points(np.asarray(f.T_world_lidar, dtype=float), f.points_lidar)
                                   for f in self.frames])
-        cells = np.floor(p_world / self.group_cell_m).astype(np.int64)
-        _, ids = np.unique(cells, axis=0, return_inverse=True)
-        return ids.reshape(-1).astype(np.int64)
+        return world_cell_groups(p_world, self.group_cell_m)

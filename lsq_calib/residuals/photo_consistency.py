@@ -49,7 +49,7 @@ from ..geometry import se3_inverse, skew
 from ..proxy import GaussianProxy
 from ..render import RenderConfig, render
 from ..sampling import image_gradients, sample_image, sample_image_with_gradient
-from .base import ALPHA_THRESHOLD, EXTRINSIC, proxy_from_values
+from .base import ALPHA_THRESHOLD, EXTRINSIC, proxy_from_values, world_cell_groups
 
 log = logging.getLogger(__name__)
 
@@ -296,9 +296,7 @@ class PhotoConsistencyResidual:
         its neighbours, share an error through the Gaussian's position and the texture around
         it, so ``tile_px`` is not used.
         """
-        cells = np.floor(self.template.means[self.obs.gaussian] / self.group_cell_m).astype(np.int64)
-        _, ids = np.unique(cells, axis=0, return_inverse=True)
-        return ids.reshape(-1).astype(np.int64)
+        return world_cell_groups(self.template.means[self.obs.gaussian], self.group_cell_m)
 
 
 class ExposureGaugeResidual:
