@@ -552,25 +552,47 @@ def factorize_spd(
 def _arrow_solver(
     A: sp.csr_array, dense_rows: np.ndarray, method: str, *, block_diagonal_max: int, dense_max_size: int
 ) -> tuple[SpdSolve, str]:
-    """Solve with dense rows/columns ``d`` eliminated last: ``S = A_dd - A_rd^T A_rr^-1 A_rd``."""
+    """Solve with dense rows/columns ``d`` eliminated last: ``S = A_dd - A_rd^T A_rr^-1 A_rd``.
+
+    ``A`` is symmetric, so ``A_rd`` is read from the few dense rows (cheap CSR row slices). When
+    ``A_rr`` is diagonal (per-Gaussian colours coupled only through per-frame exposures) it is
+    never sliced out and ``A_rd`` stays sparse: on a 270k-unknown system with 40 dense rows the
+    dense ``A_rd`` path spent about a second per factorisation on 86 MB temporaries.
+    """
     n = A.shape[0]
     mask = np.ones(n, dtype=bool)
     mask[dense_rows] = False
     rest = np.flatnonzero(mask)
-    A_rr = A[rest][:, rest]
-    A_rd = A[rest][:, dense_rows].toarray()
-    A_dd = A[dense_rows][:, dense_rows].toarray()
-    solve_rr, inner = factorize_spd(
-        A_rr, method, block_diagonal_max=block_diagonal_max, dense_max_size=dense_max_size, peel_dense_rows=False
-    )
-    X = np.asarray(solve_rr(A_rd)).reshape(rest.size, dense_rows.size)
-    S = A_dd - A_rd.T @ X
+    A_d = A[dense_rows]  # (d, n) rows
+    A_dd = A_d[:, dense_rows].toarray()
+    A_dr = sp.csr_array(A_d[:, rest])  # (d, r) = A_rd^T
+    coo = A.tocoo()
+    in_rest = mask[coo.row] & mask[coo.col]
+    if not np.any(in_rest & (coo.row != coo.col) & (coo.data != 0)):
+        diag = A.diagonal()[rest]
+        if np.any(diag <= 0):
+            raise np.linalg.LinAlgError("non-positive diagonal entry in an SPD system")
+        inv_diag = 1.0 / diag
+        X = sp.csr_array(A_dr.multiply(inv_diag[None, :]).T)  # (r, d) sparse A_rr^-1 A_rd
+
+        def solve_rr(B: np.ndarray) -> np.ndarray:
+            return B * inv_diag[:, None]
+
+        inner = "diagonal"
+        S = A_dd - (A_dr @ X).toarray()
+    else:
+        A_rr = A[rest][:, rest]
+        solve_rr, inner = factorize_spd(
+            A_rr, method, block_diagonal_max=block_diagonal_max, dense_max_size=dense_max_size, peel_dense_rows=False
+        )
+        X = np.asarray(solve_rr(A_dr.T.toarray())).reshape(rest.size, dense_rows.size)
+        S = A_dd - A_dr @ X
     factor = scipy.linalg.cho_factor(0.5 * (S + S.T), lower=True, check_finite=False)
 
     def solve_fn(B: np.ndarray) -> np.ndarray:
         B2 = B.reshape(n, -1)
         y = np.asarray(solve_rr(B2[rest])).reshape(rest.size, -1)
-        x_d = scipy.linalg.cho_solve(factor, B2[dense_rows] - A_rd.T @ y, check_finite=False)
+        x_d = scipy.linalg.cho_solve(factor, B2[dense_rows] - A_dr @ y, check_finite=False)
         out = np.empty_like(B2, dtype=float)
         out[dense_rows] = x_d
         out[rest] = y - X @ x_d

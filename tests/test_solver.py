@@ -346,9 +346,13 @@ def test_factorize_spd_picks_structure(rng: np.random.Generator) -> None:
     C = np.zeros((n + 4, n + 4))
     C[4:, :4] = 0.1 * rng.standard_normal((n, 4))
     A_arrow_bd = sp.csr_array(sp.block_diag([50 * np.eye(4), A_block]) + sp.csr_array(C + C.T))
+    # 4 dense rows around a diagonal (colours coupled only through exposures), dense rows last
+    E = np.zeros((n + 4, n + 4))
+    E[:n, n:] = 0.1 * rng.standard_normal((n, 4)) * (rng.random((n, 4)) < 0.5)
+    A_arrow_diag = sp.csr_array(sp.diags_array(np.r_[d, np.full(4, 50.0)]) + sp.csr_array(E + E.T))
     B = rng.standard_normal((n, 4))
     B_arrow = rng.standard_normal((n + 4, 3))
-    for A, kind in [(A_arrow, "arrow+splu"), (A_arrow_bd, "arrow+block_diagonal")]:
+    for A, kind in [(A_arrow, "arrow+splu"), (A_arrow_bd, "arrow+block_diagonal"), (A_arrow_diag, "arrow+diagonal")]:
         solve_fn, got = factorize_spd(A, "auto", dense_max_size=10)
         assert got == kind
         np.testing.assert_allclose(A @ solve_fn(B_arrow), B_arrow, atol=1e-8)
