@@ -17,6 +17,7 @@ Schedule (DESIGN.md section 5; the paper's gradient decoupling as block-coordina
 
     build the proxy from the accumulated scans under T_cam_lidar_init
     for each pyramid level (coarse to fine):
+        coarser than edges_only_below_scale: T_cam_lidar <- LM on edge alignment alone; next level
         for each round:
             geometry   <- LM on sparse [+ dense] inverse depth        (extrinsic, appearance fixed)
             appearance, T_cam_lidar <- LM on photometric [+ reprojection], Schur on T_cam_lidar
@@ -61,6 +62,7 @@ from .residuals import (
     VSM_BETA,
     VSM_TAU,
     SparseDepthResidual,
+    TangentColumns,
     proxy_from_values,
     proxy_values,
 )
@@ -166,6 +168,15 @@ class CalibrationConfig:
     covariance_cell_m : edge of the world cells that group the photo-consistency observations
         and the edge points for the sandwich (all views of the Gaussians in a cell, all frames'
         edge points in a cell, are one group), m.
+    edges_only_below_scale : pyramid levels coarser than this (and not the finest) turn the
+        extrinsic about the camera centre to fit the edge term alone, one LM stage with geometry,
+        appearance and the camera centre untouched (needs ``edge_alignment``). On the real KITTI
+        sample, from one of five 2 deg / 0.2 m starts, photo-consistency at 1/4 resolution moved
+        the translation 0.37 m the wrong way in its first stage and the run never recovered
+        (0.82 deg / 0.39 m); the edge term with free translation did the same (0.53 m, and
+        0.28 m on the synthetic default), since at that blur the translation trades against the
+        rotation along a shallow valley. The coarse level's three geometry fits also took a
+        third of the run time. 0 keeps photo-consistency at every level.
     geometry_refit_deg : the geometry stage runs again only when the extrinsic rotation moved by
         more than this since the last geometry fit (the depth residuals see only the rotation;
         always at the first round of the first level). With 0.5 deg, 2 rounds and 20 iterations
@@ -220,6 +231,7 @@ class CalibrationConfig:
     covariance_tile_px: int = 32
     covariance_cell_m: float = 2.0
     geometry_refit_deg: float = 0.05
+    edges_only_below_scale: float = 0.5
     proxy: ProxyConfig = field(default_factory=lambda: ProxyConfig(grayscale=True))
     render: RenderConfig = field(default_factory=RenderConfig)
     seed: int = 0
@@ -237,8 +249,15 @@ class CalibrationConfig:
             raise ConfigError(f"covariance_method must be 'sandwich' or 'plain', got {self.covariance_method!r}")
         if not (self.sigma_edge_px > 0 and self.edge_max_px > 0 and self.weight_edge >= 0):
             raise ConfigError("sigma_edge_px > 0, edge_max_px > 0 and weight_edge >= 0 are required")
+        if self.edges_only_below_scale < 0:
+            raise ConfigError("edges_only_below_scale must be >= 0")
         if self.max_rounds < 1 or self.max_frames < 2:
             raise ConfigError("max_rounds >= 1 and max_frames >= 2 are required")
+
+    def edges_only(self, scale: float) -> bool:
+        """Whether the pyramid level at ``scale`` fits the extrinsic to the edge term alone."""
+        return (self.edge_alignment and self.weight_edge > 0 and scale < self.edges_only_below_scale
+                and scale < max(self.pyramid_scales))
 
     @property
     def active_terms(self) -> tuple[str, ...]:
@@ -408,6 +427,12 @@ def _record(stage: str, level: float, rnd: int, res: SolveResult, T_before: np.n
                        {name: float(c) for name, c in res.term_costs.items()})
 
 
+def _log_error(sequence: Sequence, T_cam_lidar: np.ndarray) -> None:
+    if sequence.T_cam_lidar_gt is not None:
+        err = calibration_error(T_cam_lidar, sequence.T_cam_lidar_gt)
+        log.info("error against the ground truth: E_r %.4f deg, E_t %.4f m", err.rotation_deg, err.translation_m)
+
+
 def needed_image_frames(frames: np.ndarray, offsets: tuple[int, ...], n: int, reprojection: bool) -> list[int]:
     """Frames whose images the residuals read: the sampled frames and their reprojection targets."""
     out = set(int(t) for t in frames)
@@ -494,6 +519,23 @@ def calibrate(
         # one set of pixel samples per level for the rendered terms: a new draw each round let
         # colours seen by few samples drift and made each round's first cost jump
         level_terms = _level_image_terms(problem, proxy, config, sequence.camera, edges, blocks[EXTRINSIC].value)
+        if config.edges_only(scale):
+            say(f"edge alignment (scale {scale:g})")
+            T_before = blocks[EXTRINSIC].value
+            # rotation about the camera centre only: a translation step here ran 0.3-0.5 m the
+            # wrong way (along the optical axis) on the KITTI sample and on the synthetic default
+            edge_terms = [replace(term, block=TangentColumns(term.block, EXTRINSIC, slice(3, 6)))
+                          for term in level_terms if term.name == "edge_alignment"]
+            if edge_terms:
+                rotating = dict(blocks)
+                rotating[EXTRINSIC] = ParameterBlock.se3_rotation(EXTRINSIC, blocks[EXTRINSIC].value)
+                res = solve(edge_terms, rotating, [EXTRINSIC],
+                            SolverOptions(max_iterations=config.appearance_iterations,
+                                          min_diagonal=config.min_diagonal))
+                blocks = {**blocks, EXTRINSIC: ParameterBlock.se3(EXTRINSIC, res.values[EXTRINSIC])}
+                stages.append(_record("edges", scale, 0, res, T_before, blocks[EXTRINSIC].value))
+                _log_error(sequence, blocks[EXTRINSIC].value)
+            continue
         if config.appearance_prefit_iterations > 0:
             # fit the appearance to this level's samples before the extrinsic may move
             say(f"appearance (scale {scale:g})")
@@ -537,9 +579,7 @@ def calibrate(
             blocks = dict(res.blocks)
             last_appearance = res
             stages.append(_record(stage_name, scale, rnd, res, T_before, blocks[EXTRINSIC].value))
-            if sequence.T_cam_lidar_gt is not None:
-                err = calibration_error(blocks[EXTRINSIC].value, sequence.T_cam_lidar_gt)
-                log.info("error against the ground truth: E_r %.4f deg, E_t %.4f m", err.rotation_deg, err.translation_m)
+            _log_error(sequence, blocks[EXTRINSIC].value)
             dr, dtr = _extrinsic_delta(T_before, blocks[EXTRINSIC].value)
             if dr < tol_r and dtr < tol_t:
                 converged = True

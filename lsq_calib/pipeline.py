@@ -257,7 +257,9 @@ def expected_stage_count(config: CalibrationConfig) -> int:
     """Upper bound of the progress texts :func:`~lsq_calib.calibrate.calibrate` sends (proxy + LM stages)."""
     per_round = 2 if config.gradient_decoupling else 1
     prefit = 1 if config.appearance_prefit_iterations > 0 else 0
-    return 1 + len(config.pyramid_scales) * (prefit + config.max_rounds * per_round)
+    n_edge_levels = sum(config.edges_only(s) for s in config.pyramid_scales)
+    n_full_levels = len(config.pyramid_scales) - n_edge_levels
+    return 1 + n_edge_levels + n_full_levels * (prefit + config.max_rounds * per_round)
 
 
 def _stage_progress(show: bool, total: int, desc: str) -> tuple[Callable[[str], None], Callable[[], None]]:

@@ -137,8 +137,28 @@ class SE3Left:
         return float(np.linalg.norm(se3_log(value)))
 
 
+@dataclass(frozen=True)
+class SE3LeftRotation:
+    """The rotation part of the left update: ``T <- exp([0, phi]) @ T``, ``dx = phi`` (rad).
+
+    ``T_cam_lidar`` then turns about the camera centre (the LiDAR origin's direction changes,
+    the camera centre in the LiDAR frame does not). The Jacobians are the last three columns of
+    the :class:`SE3Left` ones (:class:`lsq_calib.residuals.base.TangentColumns`).
+    """
+
+    def tangent_size(self, value: np.ndarray) -> int:
+        return 3
+
+    def retract(self, value: np.ndarray, delta: np.ndarray) -> np.ndarray:
+        return se3_exp(np.r_[np.zeros(3), delta]) @ value
+
+    def norm(self, value: np.ndarray) -> float:
+        return float(np.linalg.norm(se3_log(value)[3:]))
+
+
 EUCLIDEAN = Euclidean()
 SE3 = SE3Left()
+SE3_ROTATION = SE3LeftRotation()
 
 
 @dataclass(frozen=True, eq=False)
@@ -158,7 +178,7 @@ class ParameterBlock:
 
     def __post_init__(self) -> None:
         value = np.asarray(self.value, dtype=float)
-        if isinstance(self.manifold, SE3Left) and value.shape != (4, 4):
+        if isinstance(self.manifold, (SE3Left, SE3LeftRotation)) and value.shape != (4, 4):
             raise ConfigError(f"parameter block {self.name!r}: an SE(3) block needs a (4, 4) value, got {value.shape}")
         object.__setattr__(self, "value", value)
 
@@ -175,6 +195,11 @@ class ParameterBlock:
     def se3(cls, name: str, T: np.ndarray) -> ParameterBlock:
         """An SE(3) block with the left update ``T <- exp(dx) @ T``."""
         return cls(name, T, SE3)
+
+    @classmethod
+    def se3_rotation(cls, name: str, T: np.ndarray) -> ParameterBlock:
+        """An SE(3) block whose steps only rotate it: ``T <- exp([0, phi]) @ T``."""
+        return cls(name, T, SE3_ROTATION)
 
 
 # --------------------------------------------------------------------------------------------

@@ -118,3 +118,20 @@ def test_synthetic_default_converges_from_2_deg_20_cm() -> None:
     e = np.array(errors)
     assert np.all(e[:, 0] < 0.5) and np.all(e[:, 1] < 0.2), e
     assert np.median(e[:, 0]) < 0.2 and np.median(e[:, 1]) < 0.05, e
+
+
+def test_coarse_level_fits_the_extrinsic_to_edges_alone(tiny) -> None:
+    """A level coarser than ``edges_only_below_scale`` is one edge-only LM stage: geometry and
+    colours untouched, the edge cost lowered, the extrinsic moved; the finest level is never
+    edge-only (photo-consistency and the covariance need it)."""
+    seq, config, T_init = tiny
+    config = replace(config, pyramid_scales=(0.5, 1.0), max_rounds=1, edges_only_below_scale=0.75)
+    assert config.edges_only(0.5) and not config.edges_only(1.0)
+    assert not replace(config, edge_alignment=False).edges_only(0.5)
+    assert not replace(config, pyramid_scales=(0.5,)).edges_only(0.5)
+    res = C.calibrate(seq, config, T_init)
+    first, second = res.stages[0], res.stages[1]
+    assert first.stage == "edges" and first.level == 0.5 and set(first.term_costs) == {"edge_alignment"}
+    assert first.final_cost < first.initial_cost and first.delta_rotation_deg > 0
+    assert second.stage == "geometry" and second.level == 1.0  # the geometry warm-up waits for the next level
+    assert all(s.level == 1.0 for s in res.stages[1:])

@@ -522,3 +522,30 @@ def test_large_arrow_problem_with_schur(rng: np.random.Generator) -> None:
     assert res.success
     xi_err = np.linalg.norm(np.linalg.inv(T_true) @ res.values["T"] - np.eye(4))
     assert xi_err < 1e-2
+
+
+def test_rotation_only_block_turns_about_the_target_origin(rng: np.random.Generator) -> None:
+    """``ParameterBlock.se3_rotation`` + ``TangentColumns``: the solve matches scipy's over the
+    rotation vector alone, and the frame's origin seen from the source frame (``-R^T t``, the
+    camera centre in the LiDAR frame for ``T_cam_lidar``) does not move."""
+    from lsq_calib.residuals import TangentColumns
+
+    P = rng.uniform(-5, 5, (50, 3))
+    T_true = se3_exp(np.r_[0.3, -0.2, 0.1, 0.05, -0.03, 0.02])
+    Q = transform_points(T_true, P) + 0.01 * rng.standard_normal((50, 3))
+    T0 = se3_exp(np.r_[0.1, 0.1, -0.1, 0.0, 0.0, 0.0])
+
+    def fun(v: Mapping[str, np.ndarray]) -> np.ndarray:
+        return (transform_points(v["T"], P) - Q).ravel()
+
+    def jac(v: Mapping[str, np.ndarray], active) -> dict:
+        return {"T": transform_points(v["T"], P, with_jacobian=True)[1].reshape(-1, 6)}
+
+    block = TangentColumns(FunctionBlock(("T",), fun, jac), "T", slice(3, 6))
+    res = solve([Term(block)], {"T": ParameterBlock.se3_rotation("T", T0)}, ["T"])
+    T = res.values["T"]
+    centre = lambda X: -X[:3, :3].T @ X[:3, 3]  # noqa: E731
+    np.testing.assert_allclose(centre(T), centre(T0), atol=1e-12)
+    ref = least_squares(lambda phi: fun({"T": se3_exp(np.r_[0, 0, 0, phi]) @ T0}), np.zeros(3), xtol=1e-14, ftol=1e-14)
+    np.testing.assert_allclose(T, se3_exp(np.r_[0, 0, 0, ref.x]) @ T0, atol=1e-7)
+    assert res.cost == pytest.approx(ref.cost, rel=1e-8)

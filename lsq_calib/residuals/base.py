@@ -185,6 +185,32 @@ def repeat_rows(J: sp.spmatrix | sp.sparray, scale: np.ndarray) -> sp.csr_matrix
     return scale_rows(J[np.repeat(np.arange(P), C)], scale.ravel())
 
 
+class TangentColumns:
+    """A residual block whose Jacobian for one parameter keeps only some tangent columns.
+
+    For a stage that moves part of a block, e.g. the rotation of ``T_cam_lidar`` alone
+    (columns 3-5 of the left SE(3) perturbation, with
+    :meth:`lsq_calib.solver.ParameterBlock.se3_rotation`). Residuals and groups are the inner
+    block's.
+    """
+
+    def __init__(self, block, name: str, columns: slice) -> None:
+        self.block = block
+        self.name = name
+        self.columns = columns
+        self.parameter_names = tuple(block.parameter_names)
+
+    def evaluate(self, values: Mapping[str, np.ndarray], want_jacobians: bool, active: AbstractSet[str]):
+        r, jacs = self.block.evaluate(values, want_jacobians, active)
+        if want_jacobians and self.name in jacs:
+            jacs = dict(jacs)
+            jacs[self.name] = jacs[self.name][:, self.columns]
+        return r, jacs
+
+    def sample_groups(self, tile_px: int) -> np.ndarray:
+        return self.block.sample_groups(tile_px)
+
+
 class RenderedResidual:
     """Common state of the blocks that render the proxy at pixel samples of several frames.
 
