@@ -1,11 +1,11 @@
 """``calibrate()``: block-coordinate Levenberg-Marquardt over the Gaussian proxy (the library call).
 
 Status (measured, README "Calibration results"): on the synthetic default scene 2 deg / 0.2 m
-and axis-aligned starts end at 0.09-0.11 deg and 0.6-1.5 cm (the issue's target is 0.1 deg /
-2 cm); the weak directions are the translation along the optical axis and the roll about it. On
-the real KITTI sample the result depends on the start and the schedule (0.058 deg / 9 cm from
-one start, 0.68 deg and a divergence to 4.2 deg from others). The covariance is over-confident
-(the true error is several sigma): it does not include the model and convergence errors.
+starts end at 0.12-0.13 deg and 1.3-1.9 cm (the issue's target is 0.1 deg / 2 cm; the rotation
+error is a roll about the optical axis that both image terms share). On the real KITTI sample
+five of six starts end at 0.15-0.19 deg / 0.9-1.3 cm in 203-215 s alone; one ran off 0.38 m
+along the optical axis. The covariance is over-confident on full runs (the true error is
+several sigma): it does not include the model and convergence errors.
 
 The image term is photo-consistency at the Gaussian centres
 (:mod:`lsq_calib.residuals.photo_consistency`): every observed Gaussian has one colour that all
@@ -610,8 +610,13 @@ def calibrate(
     timings["covariance"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t_start
     if not converged:
-        warnings.append(f"the extrinsic still moved in the last round (max_rounds={config.max_rounds}): "
-                        "not converged to tolerance")
+        last = stages[-1]
+        # measured on the KITTI sample: settled runs moved 0.03-0.05 deg in their last round, the
+        # one that ran off along the optical axis 0.15 deg / 4 cm (rounds of 0.4-1.1 deg before)
+        warnings.append(f"the extrinsic still moved {last.delta_rotation_deg:.3f} deg / "
+                        f"{100 * last.delta_translation_m:.1f} cm in the last round (max_rounds={config.max_rounds}, "
+                        f"tolerance {config.tol_rotation_deg:g} deg / {100 * config.tol_translation_m:g} cm): "
+                        "not converged; a large last move means the run may have walked off (try another start)")
     gt = sequence.T_cam_lidar_gt
     final_proxy = proxy_from_values(proxy, {k: b.value for k, b in blocks.items() if k != EXTRINSIC})
     return CalibrationResult(
