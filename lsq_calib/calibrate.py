@@ -689,7 +689,7 @@ def _level_image_terms(problem: _Problem, proxy: GaussianProxy, config: Calibrat
             if t not in edges:
                 continue
             points, image_edges = edges[t]
-            points = points_in_view(full_camera, T_cam_lidar, points)
+            points = points_in_view(full_camera, T_cam_lidar, points, margin=0.0)
             if len(points):
                 frames.append(EdgeFrame(t, points, distance_field(image_edges, max_px, smooth_sigma=widen),
                                         problem.T_world_lidar[t]))

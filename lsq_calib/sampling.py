@@ -191,6 +191,19 @@ def _bilinear_setup(shape: tuple[int, ...], pixels: np.ndarray):
     return u - u0, v - v0, u0, v0
 
 
+def inside_axes(shape: tuple[int, ...], pixels: np.ndarray) -> np.ndarray:
+    """(P, 2) bool: whether ``u`` lies in ``[0, W-1]`` and ``v`` in ``[0, H-1]``.
+
+    Outside, :func:`sample_image` reads the border (replicate), so the sampled value no longer
+    changes along that axis: its derivative there is zero. Residuals that keep a point
+    sampled as it crosses the border stay continuous (no jump to a fill value).
+    """
+    H, W = shape[0], shape[1]
+    pixels = np.asarray(pixels, dtype=float).reshape(-1, 2)
+    return np.column_stack([(pixels[:, 0] >= 0) & (pixels[:, 0] <= W - 1),
+                            (pixels[:, 1] >= 0) & (pixels[:, 1] <= H - 1)])
+
+
 def sample_image(image: np.ndarray, pixels: np.ndarray) -> np.ndarray:
     """Bilinear interpolation of an image at sub-pixel positions.
 

@@ -4,7 +4,7 @@ import pytest
 
 from lsq_calib.camera import Camera
 from lsq_calib.errors import ConfigError
-from lsq_calib.geometry import se3_exp, se3_inverse
+from lsq_calib.geometry import se3_exp, se3_inverse, transform_points
 from lsq_calib.residuals import EXTRINSIC
 from lsq_calib.residuals.edge_alignment import (
     EdgeAlignmentResidual,
@@ -12,6 +12,7 @@ from lsq_calib.residuals.edge_alignment import (
     edge_distance_field,
     lidar_edge_points,
 )
+from lsq_calib.sampling import sample_image
 from lsq_calib.solver import ParameterBlock, SolverOptions, Term, solve
 
 # camera looking along the LiDAR's x axis (LiDAR x forward, y left, z up; camera x right, y down)
@@ -132,12 +133,29 @@ def test_jacobian_matches_finite_differences(block):
     np.testing.assert_allclose(J, num, rtol=1e-4, atol=1e-4)
 
 
-def test_points_leaving_the_image_read_the_clip_value_with_zero_jacobian(block):
+def test_points_leaving_the_image_read_the_border_continuously(block):
+    """A point pushed out of the image reads the field at the nearest border pixel: the cost is
+    continuous across the border (a jump to the clip there stalled LM), with no pull along the
+    axis it crossed; only points behind the camera read the clip."""
     T = se3_exp(np.array([0.0, 0.0, 0.0, 0.0, np.radians(60.0), 0.0])) @ T_TRUE
     r, J = block.evaluate({EXTRINSIC: T}, True, {EXTRINSIC})
-    outside = r == block.max_px
-    assert outside.sum() > 0
-    assert np.all(J[EXTRINSIC][outside] == 0.0)
+    frame = block.frames[0]
+    uv, _ = CAMERA.project(transform_points(T, frame.points_lidar))
+    out_u = (uv[:, 0] < 0) | (uv[:, 0] > CAMERA.width - 1)
+    assert out_u.sum() > 0
+    u_b = np.clip(uv[:, 0], 0, CAMERA.width - 1)
+    np.testing.assert_allclose(r[out_u], sample_image(frame.distance, np.c_[u_b, uv[:, 1]])[out_u])
+    # the Jacobian is that of the border read (no pull across the border): finite differences
+    h = 1e-6
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = h
+        rp, _ = block.evaluate({EXTRINSIC: se3_exp(d) @ T})
+        rm, _ = block.evaluate({EXTRINSIC: se3_exp(-d) @ T})
+        np.testing.assert_allclose(J[EXTRINSIC][out_u, k], ((rp - rm) / (2 * h))[out_u], rtol=1e-4, atol=1e-4)
+    behind = se3_exp(np.array([0.0, 0.0, 0.0, 0.0, np.pi, 0.0])) @ T_TRUE
+    r_b, J_b = block.evaluate({EXTRINSIC: behind}, True, {EXTRINSIC})
+    assert np.all(r_b == block.max_px) and np.all(J_b[EXTRINSIC] == 0.0)
 
 
 def test_lm_aligns_the_edges_from_one_frame(block):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from lsq_calib.errors import ConfigError
-from lsq_calib.geometry import se3_exp, se3_inverse
+from lsq_calib.geometry import se3_exp, se3_inverse, transform_points
 from lsq_calib.residuals import (
     EXTRINSIC,
     ExposureGaugeResidual,
@@ -39,12 +39,22 @@ def linear_image(t: int) -> np.ndarray:
 LINEAR = {t: linear_image(t) for t in range(3)}
 
 
-def all_observations(proxy) -> Observations:
-    """Every Gaussian in every frame (no visibility test), for the Jacobian checks."""
+def all_observations(proxy, in_image_at: np.ndarray | None = None) -> Observations:
+    """Every Gaussian in every frame (no visibility test), for the Jacobian checks; with
+    ``in_image_at`` (a T_cam_lidar) only the views that project into the image under it, as
+    the observation selection keeps them."""
     G = len(proxy.means)
     frame = np.repeat(np.arange(3), G)
     gaussian = np.tile(np.arange(G), 3)
-    return Observations(frame, gaussian, np.zeros((3 * G, 2)))
+    if in_image_at is not None:
+        keep = np.zeros(3 * G, dtype=bool)
+        for t in range(3):
+            p = transform_points(in_image_at @ se3_inverse(T_WORLD_LIDAR[t]), proxy.means)
+            uv, z = CAM.project(p)
+            keep[t * G:(t + 1) * G] = (z > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] <= CAM.width - 1) \
+                & (uv[:, 1] >= 0) & (uv[:, 1] <= CAM.height - 1)
+        frame, gaussian = frame[keep], gaussian[keep]
+    return Observations(frame, gaussian, np.zeros((len(frame), 2)))
 
 
 def fd_jacobian(block, values, name, eps):
@@ -149,7 +159,7 @@ def test_cost_is_lowest_at_the_true_extrinsic():
         o = T_world_cam[:3, 3]
         hit = o + d * ((p0 - o) @ normal / (d @ normal))[:, None]
         images[t] = texture(hit).reshape(u.shape)
-    obs = all_observations(proxy)
+    obs = all_observations(proxy, in_image_at=T_CAM_LIDAR)
     block = PhotoConsistencyResidual(proxy, CAM, T_WORLD_LIDAR, obs, images)
     values = proxy_values(proxy)
     ratios = []

@@ -34,7 +34,7 @@ import numpy as np
 from ..camera import Camera
 from ..errors import ConfigError
 from ..geometry import transform_points
-from ..sampling import sample_image
+from ..sampling import inside_axes, sample_image
 from .base import EXTRINSIC, world_cell_groups
 
 
@@ -196,7 +196,10 @@ class EdgeAlignmentResidual:
     ----------
     camera : the level's (undistorted) camera; the distance fields must have its size.
     frames : per-frame :class:`EdgeFrame` data.
-    max_px : the fields' clip value, read by points outside the image.
+    max_px : the fields' clip value, read by points behind the camera. Points in front of it
+        but outside the image read the field at the nearest border pixel (zero derivative
+        across the border), so the cost is continuous for a fixed set of points: choose the
+        points inside the image at the start (:func:`points_in_view` with ``margin=0``).
     group_cell_m : edge of the world cells that group correlated points (:meth:`sample_groups`), m.
 
     ``parameter_names = ("T_cam_lidar",)``.
@@ -241,13 +244,15 @@ class EdgeAlignmentResidual:
                     uv, _, duv = cam.project(p_cam[front], with_jacobian=True)
                 else:
                     uv, _ = cam.project(p_cam[front])
-                inside = (uv[:, 0] >= 0) & (uv[:, 0] <= cam.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= cam.height - 1)
-                idx = np.flatnonzero(front)[inside]
-                px = uv[inside]
-                r[idx] = sample_image(f.distance, px)
+                idx = np.flatnonzero(front)
+                # outside the image the field is read at the nearest border pixel: the cost
+                # stays continuous as a point crosses the border (a jump to max_px there stalled
+                # LM: every step that pushed one point out cost +90 at half resolution)
+                r[idx] = sample_image(f.distance, uv)
                 if need_J:
-                    grad = np.stack([sample_image(g_u, px), sample_image(g_v, px)], axis=1)  # (n, 2) d D / d(u, v)
-                    J[idx] = np.einsum("ni,nij,njk->nk", grad, duv[inside], dp[idx])
+                    grad = np.stack([sample_image(g_u, uv), sample_image(g_v, uv)], axis=1)  # (n, 2) d D / d(u, v)
+                    grad *= inside_axes(f.distance.shape, uv)
+                    J[idx] = np.einsum("ni,nij,njk->nk", grad, duv, dp[idx])
             r_parts.append(r)
             if need_J:
                 J_parts.append(J)
