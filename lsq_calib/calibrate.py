@@ -1,10 +1,11 @@
 """``calibrate()``: block-coordinate Levenberg-Marquardt over the Gaussian proxy (the library call).
 
 Status (measured, README "Calibration results"): on the synthetic default scene 2 deg / 0.2 m
-starts end at 0.12-0.13 deg and 1.3-1.9 cm (the issue's target is 0.1 deg / 2 cm; the rotation
+starts end at 0.12-0.15 deg and 1.3-1.7 cm (the issue's target is 0.1 deg / 2 cm; the rotation
 error is a roll about the optical axis that both image terms share). On the real KITTI sample
-five of six starts end at 0.15-0.19 deg / 0.9-1.3 cm in 203-215 s alone; one ran off 0.38 m
-along the optical axis. The covariance is over-confident on full runs (the true error is
+starts end at 0.13-0.19 deg / 0.9-1.4 cm in 203-240 s alone (before the image terms were made
+continuous at the image border one start in five ran off 0.38 m along the optical axis; that
+start now converges). The covariance is over-confident on full runs (the true error is
 several sigma): it does not include the model and convergence errors.
 
 The image term is photo-consistency at the Gaussian centres

@@ -45,6 +45,7 @@ def test_true_error_lies_within_two_sigma_in_most_runs(default_runs):
     within = np.mean(np.abs(errors) <= 2.0 * sigmas, axis=0)
     assert np.all(within >= 0.75), f"fraction within 2 sigma per axis (tx ty tz rx ry rz): {within}"
     ratio = np.median(sigmas, axis=0) / np.sqrt(np.mean(errors**2, axis=0))
+    print(f"within 2 sigma (tx ty tz rx ry rz): {np.round(within, 2)}; median sigma / RMS error: {np.round(ratio, 2)}")
     assert np.all((ratio >= 0.5) & (ratio <= 10.0)), f"median sigma / RMS error per axis: {ratio}"
 
 
