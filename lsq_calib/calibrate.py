@@ -176,8 +176,9 @@ class CalibrationConfig:
         the translation 0.37 m the wrong way in its first stage and the run never recovered
         (0.82 deg / 0.39 m); the edge term with free translation did the same (0.53 m, and
         0.28 m on the synthetic default), since at that blur the translation trades against the
-        rotation along a shallow valley. The coarse level's three geometry fits also took a
-        third of the run time. 0 keeps photo-consistency at every level.
+        rotation along a shallow valley (both measured before the image terms were made
+        continuous at the image border, which also cured that start). The coarse level's three
+        geometry fits also took a third of the run time. 0 keeps photo-consistency at every level.
     geometry_refit_deg : the geometry stage runs again only when the extrinsic rotation moved by
         more than this since the last geometry fit (the depth residuals see only the rotation;
         always at the first round of the first level). With 0.5 deg, 2 rounds and 20 iterations
