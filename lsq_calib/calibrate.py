@@ -3,7 +3,7 @@
 Status (measured, README "Calibration results"): on the synthetic default scene 2 deg / 0.2 m
 starts end at 0.12-0.15 deg and 1.3-1.7 cm (the issue's target is 0.1 deg / 2 cm; the rotation
 error is a roll about the optical axis that both image terms share). On the real KITTI sample
-starts end at 0.13-0.19 deg / 0.9-1.4 cm in 203-240 s alone (before the image terms were made
+starts end at 0.06-0.19 deg / 0.9-1.6 cm in 203-304 s alone (before the image terms were made
 continuous at the image border one start in five ran off 0.38 m along the optical axis; that
 start now converges). The covariance is over-confident on full runs (the true error is
 several sigma): it does not include the model and convergence errors.
