@@ -191,13 +191,8 @@ def _bilinear_setup(shape: tuple[int, ...], pixels: np.ndarray):
     return u - u0, v - v0, u0, v0
 
 
-def inside_axes(shape: tuple[int, ...], pixels: np.ndarray) -> np.ndarray:
-    """(P, 2) bool: whether ``u`` lies in ``[0, W-1]`` and ``v`` in ``[0, H-1]``.
-
-    Outside, :func:`sample_image` reads the border (replicate), so the sampled value no longer
-    changes along that axis: its derivative there is zero. Residuals that keep a point
-    sampled as it crosses the border stay continuous (no jump to a fill value).
-    """
+def _inside_axes(shape: tuple[int, ...], pixels: np.ndarray) -> np.ndarray:
+    """(P, 2) bool: whether ``u`` lies in ``[0, W-1]`` and ``v`` in ``[0, H-1]``."""
     H, W = shape[0], shape[1]
     pixels = np.asarray(pixels, dtype=float).reshape(-1, 2)
     return np.column_stack([(pixels[:, 0] >= 0) & (pixels[:, 0] <= W - 1),
@@ -239,7 +234,10 @@ def sample_image_with_gradient(
     Parameters
     ----------
     image : (H, W) or (H, W, C).
-    pixels : (P, 2) ``(u, v)`` (clamped to the image as in :func:`sample_image`).
+    pixels : (P, 2) ``(u, v)`` (clamped to the image as in :func:`sample_image`). Outside the
+        image the value is the border's, constant across it, so the gradient's component along
+        an axis the position is clamped on is zero: a residual that keeps sampling a point as it
+        crosses the border stays continuous and its Jacobian is that of what it reads.
     grad_u, grad_v : precomputed gradient images of the same shape (e.g. :func:`image_gradients`),
         bilinearly interpolated; when both are ``None`` the exact derivative of the bilinear
         interpolant is returned instead (piecewise constant, discontinuous at pixel boundaries).
@@ -268,4 +266,4 @@ def sample_image_with_gradient(
         d_v = sample_image(grad_v, pixels).reshape(values.shape)
     else:
         raise ConfigError("give both gradient images or neither")
-    return values, np.stack([d_u, d_v], axis=-1)
+    return values, np.stack([d_u, d_v], axis=-1) * _inside_axes(img.shape, pixels)[:, None, :]

@@ -131,3 +131,23 @@ def test_bilinear_gradient_is_the_interpolants_derivative(rng):
     np.testing.assert_allclose(gv, 0.0, atol=1e-15)
     with pytest.raises(ConfigError):
         sample_image_with_gradient(image, px, gu, None)
+
+
+def test_gradient_is_zero_across_the_border_where_the_value_is_clamped(rng):
+    """Outside the image the value is the border's (replicate): its derivative along the clamped
+    axis is zero, along the other the border's own, matching finite differences."""
+    v, u = np.mgrid[0:30, 0:40].astype(float)
+    image = np.sin(0.2 * u) + 0.05 * v**1.5
+    px = np.array([[-2.5, 10.3], [45.0, 7.7], [12.4, -4.0], [20.2, 33.0], [-1.0, -1.0], [15.5, 12.5]])
+    for gu, gv in [(None, None), image_gradients(image)]:
+        vals, grad = sample_image_with_gradient(image, px, gu, gv)
+        np.testing.assert_allclose(vals[:, 0], sample_image(image, px))
+        assert grad[0, 0, 0] == 0 and grad[1, 0, 0] == 0 and grad[2, 0, 1] == 0 and grad[3, 0, 1] == 0
+        assert np.all(grad[4] == 0) and np.all(grad[5] != 0)
+    _, grad = sample_image_with_gradient(image, px)
+    eps = 1e-6
+    for k in range(2):
+        d = np.zeros(2)
+        d[k] = eps
+        fd = (sample_image(image, px + d) - sample_image(image, px - d)) / (2 * eps)
+        np.testing.assert_allclose(grad[:, 0, k], fd, rtol=1e-6, atol=1e-8)

@@ -34,7 +34,7 @@ import numpy as np
 from ..camera import Camera
 from ..errors import ConfigError
 from ..geometry import transform_points
-from ..sampling import inside_axes, sample_image
+from ..sampling import sample_image_with_gradient
 from .base import EXTRINSIC, world_cell_groups
 
 
@@ -248,11 +248,10 @@ class EdgeAlignmentResidual:
                 # outside the image the field is read at the nearest border pixel: the cost
                 # stays continuous as a point crosses the border (a jump to max_px there stalled
                 # LM: every step that pushed one point out cost +90 at half resolution)
-                r[idx] = sample_image(f.distance, uv)
+                vals, grad = sample_image_with_gradient(f.distance, uv, g_u, g_v)  # (n, 1), (n, 1, 2)
+                r[idx] = vals[:, 0]
                 if need_J:
-                    grad = np.stack([sample_image(g_u, uv), sample_image(g_v, uv)], axis=1)  # (n, 2) d D / d(u, v)
-                    grad *= inside_axes(f.distance.shape, uv)
-                    J[idx] = np.einsum("ni,nij,njk->nk", grad, duv, dp[idx])
+                    J[idx] = np.einsum("ni,nij,njk->nk", grad[:, 0], duv, dp[idx])
             r_parts.append(r)
             if need_J:
                 J_parts.append(J)

@@ -48,7 +48,7 @@ from ..errors import ConfigError
 from ..geometry import se3_inverse, skew
 from ..proxy import GaussianProxy
 from ..render import RenderConfig, render
-from ..sampling import image_gradients, inside_axes, sample_image, sample_image_with_gradient
+from ..sampling import image_gradients, sample_image, sample_image_with_gradient
 from .base import ALPHA_THRESHOLD, EXTRINSIC, proxy_from_values, world_cell_groups
 
 log = logging.getLogger(__name__)
@@ -253,12 +253,12 @@ class PhotoConsistencyResidual:
             with np.errstate(divide="ignore", invalid="ignore"):
                 uv, z, J_pi = cam.project(p, with_jacobian=True)
             # a view that leaves the image during a solve reads the border pixel (zero derivative
-            # across it) instead of dropping out: the cost stays continuous for the fixed views
+            # across it, sample_image_with_gradient) instead of dropping out: the cost stays
+            # continuous for the fixed views
             ok = (z > 0.1) & np.all(np.isfinite(uv), axis=1)
             uv = np.where(ok[:, None], uv, 0.0)
             gu, gv = self._grads[t]
             vals, grad = sample_image_with_gradient(self.images[t], uv, gu, gv)
-            grad = grad * inside_axes(self.images[t].shape, uv)[:, None, :]
             r[rows] = np.where(ok, vals[:, 0] - (gain[rows] * colors[rows] + bias[rows]), 0.0)
             valid[rows] = ok
             if want:
