@@ -115,16 +115,21 @@ def test_bilinear_sampling_is_exact_on_linear_images(rng):
         np.testing.assert_allclose(grad[:, 1], np.tile([-0.005, 0.03], (100, 1)), atol=1e-12)
 
 
-def test_bilinear_gradient_is_the_interpolants_derivative(rng):
-    image = rng.uniform(0, 1, (30, 40)).astype(np.float32)
-    px = np.column_stack([rng.uniform(1, 38, 50), rng.uniform(1, 28, 50)])
-    _, grad = sample_image_with_gradient(image, px)
+def assert_gradient_matches_fd(image, px, grad):
+    """``grad`` (P, 1, 2) of a 2-D image against central differences of :func:`sample_image`."""
     eps = 1e-6
     for k in range(2):
         d = np.zeros(2)
         d[k] = eps
         fd = (sample_image(image, px + d) - sample_image(image, px - d)) / (2 * eps)
         np.testing.assert_allclose(grad[:, 0, k], fd, rtol=1e-6, atol=1e-8)
+
+
+def test_bilinear_gradient_is_the_interpolants_derivative(rng):
+    image = rng.uniform(0, 1, (30, 40)).astype(np.float32)
+    px = np.column_stack([rng.uniform(1, 38, 50), rng.uniform(1, 28, 50)])
+    _, grad = sample_image_with_gradient(image, px)
+    assert_gradient_matches_fd(image, px, grad)
     smooth = np.sin(0.05 * np.arange(40))[None, :] * np.ones((30, 1))
     gu, gv = image_gradients(smooth)
     np.testing.assert_allclose(gu[:, 1:-1], 0.05 * np.cos(0.05 * np.arange(1, 39))[None] * np.ones((30, 1)), rtol=1e-3)
@@ -145,9 +150,4 @@ def test_gradient_is_zero_across_the_border_where_the_value_is_clamped(rng):
         assert grad[0, 0, 0] == 0 and grad[1, 0, 0] == 0 and grad[2, 0, 1] == 0 and grad[3, 0, 1] == 0
         assert np.all(grad[4] == 0) and np.all(grad[5] != 0)
     _, grad = sample_image_with_gradient(image, px)
-    eps = 1e-6
-    for k in range(2):
-        d = np.zeros(2)
-        d[k] = eps
-        fd = (sample_image(image, px + d) - sample_image(image, px - d)) / (2 * eps)
-        np.testing.assert_allclose(grad[:, 0, k], fd, rtol=1e-6, atol=1e-8)
+    assert_gradient_matches_fd(image, px, grad)
