@@ -11,6 +11,7 @@ from lsq_calib.residuals.edge_alignment import (
     EdgeFrame,
     edge_distance_field,
     lidar_edge_points,
+    scan_rings,
 )
 from lsq_calib.sampling import sample_image
 from lsq_calib.solver import ParameterBlock, SolverOptions, Term, solve
@@ -89,6 +90,59 @@ def test_edge_points_lie_on_the_panel_silhouettes():
     az = np.radians(np.arange(-30, 30, 0.1))
     wall = np.stack([np.full_like(az, 10.0), 10.0 * np.tan(az), np.zeros_like(az)], axis=1)
     assert len(lidar_edge_points(wall)) == 0
+
+
+def _ring_directions(elevations_deg: np.ndarray, azimuth_step_deg: float) -> np.ndarray:
+    """Unit rays (rings, azimuths, 3), ring after ring, azimuth rising from -180 deg."""
+    az = np.radians(np.arange(-180.0, 180.0, azimuth_step_deg))
+    el = np.radians(elevations_deg)[:, None]
+    return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el) + 0 * az], axis=-1)
+
+
+def test_scan_rings_from_scan_order_elevation_clusters_or_bins():
+    rng = np.random.default_rng(0)
+    elevations = np.linspace(2.0, -8.33, 32)  # 1/3 deg apart: a 0.4 deg bin would merge rings
+    d = _ring_directions(elevations, 0.5)
+    truth = np.repeat(np.arange(32), d.shape[1])
+    # ring-major storage (KITTI .bin): one azimuth wrap per ring; jittered elevations (beam
+    # offsets) do not matter, and the rings are ranked top first whatever order they are stored in
+    perm = rng.permutation(32)
+    ring_major = np.concatenate([20.0 * d[k] for k in perm])
+    ring_major[:, 2] += 20.0 * np.radians(rng.normal(0.0, 0.05, len(ring_major)))
+    assert np.array_equal(scan_rings(ring_major), np.repeat(perm, d.shape[1]))
+    # column-major storage with exact elevations (a simulator): clusters of equal elevation
+    column_major = 20.0 * d.transpose(1, 0, 2).reshape(-1, 3)
+    assert np.array_equal(scan_rings(column_major), truth.reshape(32, -1).T.ravel())
+    # neither: elevation bins
+    cloud = rng.normal(size=(5000, 3))
+    rings = scan_rings(cloud, elevation_bin_deg=10.0)
+    el = np.degrees(np.arcsin(cloud[:, 2] / np.linalg.norm(cloud, axis=1)))
+    assert rings.max() < 18 and np.all(np.diff(rings[np.argsort(-el)]) >= 0)
+
+
+def test_grazing_road_gives_no_edges_but_a_box_on_it_does():
+    """Flat road under a 64-ring sensor: its ranges grow 10-20 % per ring with no contour."""
+    elevations = np.concatenate([np.linspace(2.0, -8.33, 32), np.linspace(-8.87, -24.9, 32)])
+    d = _ring_directions(elevations, 0.2).reshape(-1, 3)
+    height = 1.73
+    down = d[:, 2] < -1e-6
+    t_road = np.where(down, height / np.maximum(-d[:, 2], 1e-9), np.inf)
+    # a 1 m high box 12 m ahead, 2 m wide: the rays that meet its front face stop there
+    t_box = 12.0 / np.maximum(d[:, 0], 1e-9)
+    on_box = (d[:, 0] > 0) & (np.abs(t_box * d[:, 1]) < 1.0) & (t_box * d[:, 2] > -height) & (t_box * d[:, 2] < -height + 1.0)
+    t = np.where(on_box & (t_box < t_road), t_box, t_road)
+    keep = np.isfinite(t) & (t < 80.0)
+    scan = (t[:, None] * d)[keep]
+    road_keep = np.isfinite(t_road) & (t_road < 80.0)
+    road = (t_road[:, None] * d)[road_keep]
+    assert len(lidar_edge_points(road)) == 0
+    assert len(lidar_edge_points(road, grazing_ratio=0.0)) > 100  # the test off: the far road jumps
+    edges = lidar_edge_points(scan)
+    assert len(edges) > 10
+    assert np.all(np.abs(edges[:, 0] - 12.0) < 0.05), "every edge point is on the box's front face"
+    top = np.abs(edges[:, 2] - (-height + 1.0)) < 0.05
+    sides = np.abs(np.abs(edges[:, 1]) - 1.0) < 0.05
+    assert top.any() and sides.any() and np.all(top | sides)
 
 
 def test_distance_field_is_zero_on_edges_and_clipped():
