@@ -114,12 +114,17 @@ class CalibrationConfig:
         image mixes foreground and background differently in each frame and where a Gaussian a
         little off the true silhouette reads the wrong side. ``None`` (default): decided from the
         map, :attr:`contour_window_auto_px` when its median local thickness
-        (:func:`lsq_calib.mapping.surface_thickness`) exceeds :attr:`sharp_map_thickness_m`, else 0.
-        Measured from 2 deg / 0.2 m (with the edge term, weight 100): on the real KITTI sample
-        (map 1.5 cm thick) contours kept walked to 1.6 deg, dropped (5 px) gave 0.19 deg / 1.1 cm;
-        on the noise-free synthetic default (map < 1 mm thick) kept 0.12 deg / 2.5 cm, dropped
-        0.13 deg / 7.6 cm (there the contours carry the translation).
-    contour_window_auto_px, sharp_map_thickness_m : the automatic rule above (px of the level, m).
+        (:func:`lsq_calib.mapping.surface_thickness`) exceeds :attr:`sharp_map_thickness_m`, else
+        :attr:`contour_window_sharp_px`; 0 keeps every view. Measured from 2 deg / 0.2 m (with
+        the edge term, weight 100): on the real KITTI sample (map 1.5 cm thick) contours kept
+        walked to 1.6 deg, dropped over 5 px gave 0.13-0.19 deg, over 3 px 0.31 deg (start #1).
+        On the noise-free synthetic default (map < 1 mm thick), started at the truth at full
+        resolution without the edge term, photo-consistency ended 0.140 deg off in roll with the
+        contours kept and 0.053 deg with a 3 px window; from 2 deg (seeds 0, 1, with edges) kept
+        0.098 / 0.101 deg, 3 px 0.059 / 0.056 deg, 5 px 0.038 deg (seed 0) with sigmas 2-5x
+        larger (ty 25 mm).
+    contour_window_auto_px, contour_window_sharp_px, sharp_map_thickness_m : the automatic rule
+        above (px of the level, px of the level, m).
     photometric_pixels, depth_pixels, reprojection_pixels : samples per frame and level.
     reprojection_offsets : frame offsets ``s`` of the reprojection pairs ``(t, t+s)``.
     sigma_intensity : expected photometric noise, intensity units (images in [0, 1]).
@@ -203,6 +208,7 @@ class CalibrationConfig:
     consistency_min_gradient: float = 0.02
     consistency_edge_window_px: int | None = None
     contour_window_auto_px: int = 5
+    contour_window_sharp_px: int = 3
     sharp_map_thickness_m: float = 0.005
     photometric_pixels: int = 3000
     depth_pixels: int = 2000
@@ -249,6 +255,9 @@ class CalibrationConfig:
             raise ConfigError(f"appearance_solver must be 'cgnr' or 'schur', got {self.appearance_solver!r}")
         if self.covariance_method not in ("sandwich", "plain"):
             raise ConfigError(f"covariance_method must be 'sandwich' or 'plain', got {self.covariance_method!r}")
+        if min(self.contour_window_auto_px, self.contour_window_sharp_px,
+               0 if self.consistency_edge_window_px is None else self.consistency_edge_window_px) < 0:
+            raise ConfigError("contour windows (consistency_edge_window_px, contour_window_*_px) must be >= 0")
         if not (self.sigma_edge_px > 0 and self.edge_max_px > 0 and self.weight_edge >= 0):
             raise ConfigError("sigma_edge_px > 0, edge_max_px > 0 and weight_edge >= 0 are required")
         if self.edges_only_below_scale < 0:
@@ -485,7 +494,8 @@ def calibrate(
     proxy = build_proxy(sequence, T_world_lidar, T_init, config.proxy)
     if config.consistency_edge_window_px is None:
         thickness = surface_thickness(proxy.means, config.proxy.neighbours)
-        window = config.contour_window_auto_px if thickness > config.sharp_map_thickness_m else 0
+        window = (config.contour_window_auto_px if thickness > config.sharp_map_thickness_m
+                  else config.contour_window_sharp_px)
         log.info("map surfaces %.1f mm thick (median): contour views %s", 1e3 * thickness,
                  f"dropped ({window} px window)" if window else "kept")
         config = replace(config, consistency_edge_window_px=window)  # the result records the choice
