@@ -115,14 +115,14 @@ class CalibrationConfig:
         little off the true silhouette reads the wrong side. ``None`` (default): decided from the
         map, :attr:`contour_window_auto_px` when its median local thickness
         (:func:`lsq_calib.mapping.surface_thickness`) exceeds :attr:`sharp_map_thickness_m`, else
-        :attr:`contour_window_sharp_px`; 0 keeps every view. Measured from 2 deg / 0.2 m (with
-        the edge term, weight 100): on the real KITTI sample (map 1.5 cm thick) contours kept
-        walked to 1.6 deg, dropped over 5 px gave 0.13-0.19 deg, over 3 px 0.31 deg (start #1).
-        On the noise-free synthetic default (map < 1 mm thick), started at the truth at full
-        resolution without the edge term, photo-consistency ended 0.140 deg off in roll with the
-        contours kept and 0.053 deg with a 3 px window; from 2 deg (seeds 0, 1, with edges) kept
-        0.098 / 0.101 deg, 3 px 0.059 / 0.056 deg, 5 px 0.038 deg (seed 0) with sigmas 2-5x
-        larger (ty 25 mm).
+        :attr:`contour_window_sharp_px`; 0 keeps every view. Measured from 2 deg / 0.2 m (with the
+        edge term, weight 100): on the real KITTI sample (map 1.5 cm thick) contours kept walked to
+        1.6 deg, dropped over 5 px gave 0.13-0.19 deg; harness start #2 ended at 0.13 deg with 5 px
+        and 0.31 deg with 3 px. On the noise-free synthetic default (map < 1 mm thick), started at
+        the truth at full resolution without the edge term, photo-consistency ended 0.140 deg off in
+        roll with the contours kept and 0.053 deg with a 3 px window; from 2 deg (seeds 0, 1, with
+        edges) kept 0.098 / 0.101 deg, 3 px 0.059 / 0.056 deg, 5 px 0.038 deg (seed 0) with sigmas
+        2-5x larger (ty 25 mm).
     contour_window_auto_px, contour_window_sharp_px, sharp_map_thickness_m : the automatic rule
         above (px of the level, px of the level, m).
     photometric_pixels, depth_pixels, reprojection_pixels : samples per frame and level.
@@ -167,7 +167,8 @@ class CalibrationConfig:
         cost still falls 2 deg away in roll while the edge cost has its minimum within 0.1 deg
         of the truth on every axis). Measured from 2 deg / 0.2 m: KITTI sample 0.19 deg / 1.1 cm
         (weight 100, contours dropped; without edges 4.2 deg / 17 cm); synthetic default
-        0.12 deg / 2.5 cm (weight 100), 0.15 deg / 6.1 cm (1000), 0.11 deg / 1.5 cm (no edges).
+        0.12 deg / 2.5 cm (weight 100), 0.15 deg / 6.1 cm (1000), 0.11 deg / 1.5 cm (no edges),
+        all before the edge points followed the scan rings and sharp maps dropped contour views.
     covariance_method : ``"sandwich"`` (each term's groups of correlated residuals, see
         ``covariance_cell_m`` and ``covariance_tile_px``, taken as independent) or ``"plain"``.
     covariance_tile_px : tile edge of the sandwich groups of rendered terms, pixels of the finest level.

@@ -100,16 +100,11 @@ def test_edge_switch_adds_or_removes_its_term(tiny) -> None:
 
 @pytest.mark.slow
 def test_synthetic_default_converges_from_2_deg_20_cm() -> None:
-    """Five seeded starts at exactly 2 deg / 0.2 m on the synthetic default (4.5-9 minutes each here).
-
-    Guards the level reached (README "Calibration results"; measured: 0.120-0.149 deg,
-    1.3-1.7 cm): every run must end within 0.2 deg and 4 cm, and the median run within
-    0.18 deg and 2.5 cm. The issue's target (every run within 0.1 deg / 2 cm) is met in
-    translation, not in rotation (a 0.1 deg roll bias of both image terms on this scene).
-    """
+    """Issue 5: from 10 seeded starts at exactly 2 deg / 0.2 m on the synthetic default, every run
+    ends within 0.1 deg and 2 cm (about 4.5 minutes each here; README "Calibration results")."""
     seq = load_synthetic()
     errors = []
-    for seed in range(5):
+    for seed in range(10):
         T_init = perturb_extrinsic(seq.T_cam_lidar_gt, 2.0, 0.2, np.random.default_rng(seed))
         res = C.calibrate(seq, C.CalibrationConfig(), T_init)
         print(f"seed {seed}: E_r {res.error.rotation_deg:.3f} deg, E_t {res.error.translation_m:.4f} m, "
@@ -117,8 +112,7 @@ def test_synthetic_default_converges_from_2_deg_20_cm() -> None:
               f"{res.timings_s['total']:.0f} s")
         errors.append((res.error.rotation_deg, res.error.translation_m))
     e = np.array(errors)
-    assert np.all(e[:, 0] < 0.2) and np.all(e[:, 1] < 0.04), e
-    assert np.median(e[:, 0]) < 0.18 and np.median(e[:, 1]) < 0.025, e
+    assert np.all(e[:, 0] < 0.1) and np.all(e[:, 1] < 0.02), e
 
 
 def test_coarse_level_fits_the_extrinsic_to_edges_alone(tiny) -> None:

@@ -1,8 +1,11 @@
 """The reported covariance of calibrate() against the true error (slow: about 20 short runs).
 
-A reduced schedule keeps the runs short (half resolution, 10 frames, one round of 15 LM
-iterations, starts 0.5 deg / 5 cm from the truth): the covariance describes the estimate the
-schedule returns, so its honesty can be checked on any schedule that converges.
+A reduced schedule keeps the runs short (the full-resolution level alone, 10 frames, one round
+of 15 LM iterations, starts 0.5 deg / 5 cm from the truth; 40-50 s a run here): the covariance
+describes the estimate the schedule returns, so its honesty can be checked on any schedule that
+converges. Half resolution alone is no longer such a schedule: with contour views dropped on the
+sharp synthetic map it keeps too few photo-consistency views (sigma_z 5 cm, flagged poorly
+constrained) for the question to mean much.
 """
 from dataclasses import replace
 
@@ -14,7 +17,7 @@ from lsq_calib.datasets.synthetic import PRESETS, load_synthetic
 from lsq_calib.geometry import se3_inverse, se3_log
 from lsq_calib.metrics import perturb_extrinsic, sample_initial_extrinsics
 
-SHORT = replace(CalibrationConfig(), pyramid_scales=(0.5,), max_rounds=1, appearance_iterations=15, max_frames=10)
+SHORT = replace(CalibrationConfig(), pyramid_scales=(1.0,), max_rounds=1, appearance_iterations=15, max_frames=10)
 N_RUNS = 20
 
 
@@ -34,18 +37,16 @@ def default_runs():
 @pytest.mark.slow
 def test_true_error_lies_within_two_sigma_in_most_runs(default_runs):
     """Issue 5 asks: the true error within 2 sigma on each axis in at least 80 % of the runs, and
-    sigma at most 5x the RMS error. Measured (20 runs, 2026-12-15): within 2 sigma 0.95, 1.0,
-    0.80, 1.0, 1.0, 1.0 (tx ty tz rx ry rz); median sigma / RMS error 0.96, 8.6, 0.61, 4.6, 1.3,
-    1.0. So the 80 % holds (tz just: its error is a bias, -2 to -5 cm in every run) and the 5x
-    does not on ty (errors of 0.5 mm against a sigma of 8 mm). The asserts guard that level:
-    every axis at least 75 % within 2 sigma, and sigma between half and ten times the RMS error.
+    sigma at most 5x the RMS error. Measured on three of the runs (2026-12-15): sigma / error
+    1.5-3 on translation, 1.6-1.9 on rx, ry, about 6 on rz. The asserts guard the issue's 80 %
+    and sigma between half and ten times the RMS error (the issue's 5x is reported by -s).
     """
     errors, sigmas, _ = default_runs
     assert np.all(np.isfinite(sigmas))
     within = np.mean(np.abs(errors) <= 2.0 * sigmas, axis=0)
-    assert np.all(within >= 0.75), f"fraction within 2 sigma per axis (tx ty tz rx ry rz): {within}"
     ratio = np.median(sigmas, axis=0) / np.sqrt(np.mean(errors**2, axis=0))
     print(f"within 2 sigma (tx ty tz rx ry rz): {np.round(within, 2)}; median sigma / RMS error: {np.round(ratio, 2)}")
+    assert np.all(within >= 0.8), f"fraction within 2 sigma per axis (tx ty tz rx ry rz): {within}"
     assert np.all((ratio >= 0.5) & (ratio <= 10.0)), f"median sigma / RMS error per axis: {ratio}"
 
 
