@@ -58,7 +58,7 @@ def test_street_scene_flags_no_direction(default_runs):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason=(
+@pytest.mark.xfail(strict=False, raises=AssertionError, reason=(
     "known defect (issue 5, 2026-12-15): since the edge points follow the scan rings and sharp maps "
     "drop contour views, short runs on the straight open road end 14-40 cm off with sigmas of "
     "1-13 mm and no flag (full resolution: 14 cm, sigma_z 12.5 mm; half resolution with contours "
