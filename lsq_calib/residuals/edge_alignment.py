@@ -10,8 +10,9 @@ distance field of the image's edges::
 ``max_px`` and smoothed so its gradient is defined. The calibration keeps the full-resolution
 edges at every pyramid level and widens the clip and the blur by ``1 / scale`` instead (Canny on
 a quarter-resolution KITTI image, 310 x 94, misled the coarse level). It is a point-to-edge distance, so
-a Gauss-Newton step behaves like point-to-line ICP. A point that leaves the image reads the
-clip value with a zero Jacobian (the residual count stays fixed within a solve).
+a Gauss-Newton step behaves like point-to-line ICP. A point that leaves the image mid-solve reads the
+nearest border pixel (zero derivative across the border), one behind the camera the clip value
+with a zero Jacobian: the residual count stays fixed within a solve and the cost continuous.
 
 Why the calibration needs it: photo-consistency measures parallax between views. For a rig
 moving along its optical axis a roll of the extrinsic about that axis moves projected points
