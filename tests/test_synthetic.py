@@ -180,6 +180,23 @@ def test_same_seed_same_bytes_other_seed_other_world(tmp_path: Path) -> None:
     assert not filecmp.cmp(a / rel, c / rel, shallow=False)
 
 
+
+def test_noise_seed_redraws_sensor_noise_over_the_same_scene(tmp_path: Path) -> None:
+    """``noise_seed`` changes the pixel and range noise and nothing else (Monte-Carlo covariance checks)."""
+    a = build_drive(TINY)
+    b = build_drive(replace(TINY, noise_seed=99))
+    np.testing.assert_array_equal(a.T_world_lidar, b.T_world_lidar)
+    np.testing.assert_array_equal(a.exposures, b.exposures)
+    np.testing.assert_array_equal(a.render_radiance(0), b.render_radiance(0))
+    np.testing.assert_array_equal(a.render_scan(0, with_noise=False), b.render_scan(0, with_noise=False))
+    img_a, img_b = a.render_image(0).astype(int), b.render_image(0).astype(int)
+    assert np.any(img_a != img_b) and np.abs(img_a - img_b).mean() < 3.0  # 2 grey levels of noise each
+    scan_a, scan_b = a.render_scan(0), b.render_scan(0)
+    assert scan_a.shape != scan_b.shape or np.any(scan_a != scan_b)
+    # the default (None) is the scene seed, so existing datasets keep their noise and cache key
+    np.testing.assert_array_equal(build_drive(replace(TINY, noise_seed=TINY.seed)).render_image(0), a.render_image(0))
+    assert replace(TINY, noise_seed=None).hash() == TINY.hash() != replace(TINY, noise_seed=TINY.seed).hash()
+
 def test_noise_kernel_matches_numpy_reference(rng: np.random.Generator) -> None:
     noise = NoiseField(5)
     p = rng.uniform(-300.0, 300.0, size=(20000, 3))

@@ -82,7 +82,11 @@ class SyntheticConfig:
 
     Attributes
     ----------
-    seed : scene layout, colours, textures, body sway, sensor noise.
+    seed : scene layout, colours, textures, body sway, exposures, and (unless ``noise_seed``
+        is given) sensor noise.
+    noise_seed : seed of the sensor-noise draws alone (pixel noise, range noise, dropout);
+        ``None``: ``seed``. Changing it redraws the noise over the same scene (Monte-Carlo
+        checks of the covariance).
     n_frames : number of frames, at ``frame_rate_hz``.
     frame_rate_hz : frame rate (KITTI: 10 Hz).
     speed_mps : ego speed along the road centre line, m/s.
@@ -133,6 +137,7 @@ class SyntheticConfig:
     n_moving_cars: int = 0
     moving_car_speed_mps: float = 10.0
     T_cam_lidar: tuple[float, ...] | None = None
+    noise_seed: int | None = None
 
     def __post_init__(self) -> None:
         def need(ok: bool, what: str) -> None:
@@ -167,7 +172,10 @@ class SyntheticConfig:
 
     def hash(self) -> str:
         """Stable 16-hex-digit key of this config and the generator version (cache folder name)."""
-        payload = json.dumps({"version": GENERATOR_VERSION, "config": asdict(self)}, sort_keys=True)
+        config = asdict(self)
+        if self.noise_seed is None:
+            del config["noise_seed"]  # keys of configs from before the field existed stay valid
+        payload = json.dumps({"version": GENERATOR_VERSION, "config": config}, sort_keys=True)
         return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
 
@@ -365,6 +373,11 @@ class SyntheticDrive:
     _cam_dirs: np.ndarray = field(repr=False, default=None)
 
     @property
+    def noise_seed(self) -> int:
+        """Seed of the sensor-noise draws (``config.noise_seed``, else ``config.seed``)."""
+        return self.config.seed if self.config.noise_seed is None else self.config.noise_seed
+
+    @property
     def T_world_cam(self) -> np.ndarray:
         """(N, 4, 4) camera-2 poses ``T_world_lidar @ inv(T_cam_lidar)``."""
         return self.T_world_lidar @ se3_inverse(self.rig.T_cam_lidar)
@@ -382,7 +395,7 @@ class SyntheticDrive:
         keep = hits.hit & (r <= cfg.lidar_max_range_m) & (r >= cfg.lidar_min_range_m)
         intensity = luminance(self.world.albedo(hits))
         if with_noise:
-            rng = np.random.default_rng([cfg.seed, 4, i])
+            rng = np.random.default_rng([self.noise_seed, 4, i])
             if cfg.lidar_range_noise_m > 0:
                 r = r + rng.normal(0.0, cfg.lidar_range_noise_m, size=r.shape)
             if cfg.lidar_dropout > 0:
@@ -411,7 +424,7 @@ class SyntheticDrive:
         gain, bias = self.exposures[i]
         img = gain * self.render_radiance(i) + bias
         if self.config.pixel_noise_sigma > 0:
-            rng = np.random.default_rng([self.config.seed, 5, i])
+            rng = np.random.default_rng([self.noise_seed, 5, i])
             img = img + rng.normal(0.0, self.config.pixel_noise_sigma / 255.0, size=img.shape)
         return np.clip(np.rint(img * 255.0), 0, 255).astype(np.uint8)
 
