@@ -232,3 +232,102 @@ def test_groups_are_world_cells(rng):
     np.testing.assert_array_equal(groups[:, None] == groups[None], same_cell)
     with pytest.raises(ConfigError):
         PhotoConsistencyResidual(proxy, CAM, T_WORLD_LIDAR, obs, IMAGES, group_cell_m=0.0)
+
+
+def _sliding_plane_setup():
+    """A textured plane 5 m in front of the camera, disc Gaussians on it, and five frames of a
+    rig that only translates parallel to it; each frame sees the texture with its own amount of
+    fine detail (as far views see it blurred). Returns (block, values, R_world_cam)."""
+    R_world_cam = se3_inverse(T_CAM_LIDAR)[:3, :3]  # constant: the rig does not rotate
+    T_world_lidar = np.stack([se3_from_rt(np.eye(3), R_world_cam @ np.array([0.2 * t, 0.05 * t, 0.0])) for t in range(5)])
+    T_world_cam0 = T_world_lidar[0] @ se3_inverse(T_CAM_LIDAR)
+    x, y = np.meshgrid(np.arange(-3.0, 3.0 + 1e-9, 0.4), np.arange(-2.0, 2.0 + 1e-9, 0.4))
+    p_cam0 = np.column_stack([x.ravel(), y.ravel(), np.full(x.size, 5.0)])
+    G = len(p_cam0)
+    from lsq_calib.geometry import so3_log
+    from lsq_calib.proxy import GaussianProxy
+
+    proxy = GaussianProxy(means=transform_points(T_world_cam0, p_cam0),
+                          log_scales=np.log(np.tile([0.3, 0.2, 0.01], (G, 1))),
+                          rotations=np.tile(so3_log(R_world_cam), (G, 1)),  # third axis: the plane normal
+                          opacity_logits=np.full(G, 3.0), colors=np.full((G, 1), 0.5),
+                          exposure=np.tile([1.0, 0.0], (5, 1)))
+    p0, normal = T_world_cam0[:3, 3] + 5.0 * R_world_cam[:, 2], R_world_cam[:, 2]
+    v, u = np.mgrid[0 : CAM.height, 0 : CAM.width].astype(float)
+    rays_cam = CAM.unproject(np.c_[u.ravel(), v.ravel()], np.ones(u.size))
+    images = {}
+    for t in range(5):
+        T_world_cam = T_world_lidar[t] @ se3_inverse(T_CAM_LIDAR)
+        d = rays_cam @ T_world_cam[:3, :3].T
+        o = T_world_cam[:3, 3]
+        hit = o + d * ((p0 - o) @ normal / (d @ normal))[:, None]
+        coarse, fine = 1.0 - 0.1 * t, 1.0 - 0.2 * t  # contrast left of each texture component
+        texture = (0.5 + 0.2 * coarse * np.sin(1.3 * hit[:, 0] + 0.4 * hit[:, 1])
+                   + 0.1 * fine * np.sin(4.1 * hit[:, 1] - 3.3 * hit[:, 2]))
+        images[t] = texture.reshape(u.shape)
+    frames, gaussians = [], []
+    for t in range(5):
+        uv, z = CAM.project(transform_points(T_CAM_LIDAR @ se3_inverse(T_world_lidar[t]), proxy.means))
+        inside = np.flatnonzero((z > 0.1) & CAM.in_image(uv, margin=3.0))
+        frames.append(np.full(inside.size, t))
+        gaussians.append(inside)
+    frame, gaussian = np.concatenate(frames), np.concatenate(gaussians)
+    order = np.lexsort((frame, gaussian))
+    obs = Observations(frame[order], gaussian[order], np.zeros((len(order), 2)))
+    block = PhotoConsistencyResidual(proxy, CAM, T_world_lidar, obs, images)
+    values = proxy_values(proxy)
+    values[EXTRINSIC] = T_CAM_LIDAR
+    values["colors"] = fitted_colors(block, values)
+    return block, values, R_world_cam
+
+
+def test_extrinsic_information_eliminates_colours_and_the_texture_slide():
+    block, values, _ = _sliding_plane_setup()
+    rng = np.random.default_rng(3)
+    w = rng.uniform(0.5, 2.0, block.n_residuals)
+    _, jac = block.evaluate(values, True, frozenset([EXTRINSIC, "means", "colors"]))
+    J_xi, J_c, J_mu = jac[EXTRINSIC], jac["colors"].toarray(), jac["means"].toarray()
+    proxy = block.template
+    B = np.zeros((J_mu.shape[1], 2 * len(proxy.means)))  # each Gaussian's two disc axes
+    from lsq_calib.geometry import so3_exp
+    for g, R in enumerate(so3_exp(proxy.rotations)):
+        B[3 * g:3 * g + 3, 2 * g:2 * g + 2] = R[:, :2]
+
+    views = np.bincount(block.obs.gaussian, weights=block.mask.astype(float))
+    w_kept = np.where(views[block.obs.gaussian] >= 4, w, 0.0)  # nuisance blocks of full rank
+
+    def schur(N):
+        W = w_kept[:, None]
+        N = N[:, np.any(W * N != 0, axis=0)]  # the kept Gaussians' nuisances
+        return J_xi.T @ (W * J_xi) - J_xi.T @ (W * N) @ np.linalg.solve(N.T @ (W * N), N.T @ (W * J_xi))
+
+    H_image = block.extrinsic_information(values, w, slide=False, min_views=4)
+    H_geometric = block.extrinsic_information(values, w, slide=True, min_views=4)
+    assert 0 < np.count_nonzero(w_kept) < len(w)
+    np.testing.assert_allclose(H_image, schur(J_c), rtol=1e-8, atol=1e-8 * np.abs(H_image).max())
+    np.testing.assert_allclose(H_geometric, schur(np.hstack([J_c, J_mu @ B])), rtol=1e-7, atol=1e-8 * np.abs(H_image).max())
+    assert np.linalg.eigvalsh(H_image - H_geometric).min() > -1e-9 * np.abs(H_image).max()
+    with pytest.raises(ConfigError):
+        block.extrinsic_information(values, w[:-1], slide=False)
+
+
+def test_translation_parallel_to_a_plane_is_flagged_on_a_drive_without_rotation():
+    """Each view sees the texture with its own detail, so the colours alone leave information on a
+    camera translation parallel to the plane (the views disagree differently as it slides), but
+    all of it is explained by a slide of the texture: exactly those two directions are flagged."""
+    from lsq_calib.observability import geometric_support
+
+    block, values, _ = _sliding_plane_setup()
+    w = np.ones(block.n_residuals)
+    H_image = block.extrinsic_information(values, w, slide=False, min_views=4)
+    H_geometric = block.extrinsic_information(values, w, slide=True, min_views=4)
+    # the colours alone leave information in the plane (rho_x, rho_y); the slide removes all of it
+    assert np.linalg.eigvalsh(H_image[:2, :2]).min() > 1e-2 * H_image[2, 2]
+    assert np.abs(np.linalg.eigvalsh(H_geometric[:2, :2])).max() < 1e-6 * np.linalg.eigvalsh(H_image[:2, :2]).min()
+    # (a translation along the normal is only weakly geometric over this 0.8 m baseline: 5e-4)
+    support = geometric_support(H_image, H_geometric, np.linalg.inv(H_image), min_fraction=1e-4)
+    assert support.unobserved == (0, 1), support.fractions
+    assert support.fractions[1] < 1e-8 and support.fractions[2] > 1e-4
+    flagged = support.directions[:, :2]
+    assert np.abs(flagged[2:]).max() < 1e-3  # rho_x and rho_y only: the plane's own directions
+    assert len(support.warnings) == 2 and all("poorly constrained direction" in line for line in support.warnings)
