@@ -43,6 +43,7 @@ import numpy as np
 
 from .camera import Camera
 from .covariance import EigenReport, block_covariance, eigen_report
+from .observability import MIN_GEOMETRIC_FRACTION, GeometricSupport, extrinsic_information, geometric_support
 from .datasets.base import Sequence
 from .errors import ConfigError, DegenerateError
 from .geometry import rotation_angle_deg, se3_inverse, transform_points
@@ -194,6 +195,11 @@ class CalibrationConfig:
     covariance_method : ``"sandwich"`` (each term's groups of correlated residuals, see
         ``covariance_cell_m`` and ``covariance_tile_px``, taken as independent) or ``"plain"``.
     covariance_tile_px : tile edge of the sandwich groups of rendered terms, pixels of the finest level.
+    min_geometric_fraction : flag directions of the extrinsic whose photo-consistency information
+        is geometric (survives a slide of the texture along the surfaces,
+        :mod:`lsq_calib.observability`) for less than this fraction (0 disables the check).
+        Measured smallest fractions: straight open road 4e-6 and 5e-4 (flagged), synthetic street
+        5e-3 to 8e-3, KITTI sample 5e-3.
     covariance_cell_m : edge of the world cells that group the photo-consistency observations
         and the edge points for the sandwich (all views of the Gaussians in a cell, all frames'
         edge points in a cell, are one group), m.
@@ -263,6 +269,7 @@ class CalibrationConfig:
     covariance_method: str = "sandwich"
     covariance_tile_px: int = 32
     covariance_cell_m: float = 2.0
+    min_geometric_fraction: float = MIN_GEOMETRIC_FRACTION
     geometry_refit_deg: float = 0.05
     edges_only_below_scale: float = 0.5
     proxy: ProxyConfig = field(default_factory=lambda: ProxyConfig(grayscale=True))
@@ -289,6 +296,8 @@ class CalibrationConfig:
             raise ConfigError("sigma_edge_px > 0, edge_max_px > 0 and weight_edge >= 0 are required")
         if self.edges_only_below_scale < 0:
             raise ConfigError("edges_only_below_scale must be >= 0")
+        if not 0 <= self.min_geometric_fraction < 1:
+            raise ConfigError(f"min_geometric_fraction must be in [0, 1), got {self.min_geometric_fraction}")
         if self.max_rounds < 1 or self.max_frames < 2:
             raise ConfigError("max_rounds >= 1 and max_frames >= 2 are required")
 
@@ -342,6 +351,8 @@ class CalibrationResult:
     std_translation_m, std_rotation_deg : (3,) per-axis standard deviations (camera x, y, z).
     eigen : eigen-decomposition of the covariance with poorly constrained directions (``None``, and
         the covariance NaN, when the information cannot determine it; ``warnings`` says why).
+    geometric_support : directions the scene geometry and motion leave unobserved, which the
+        covariance cannot show (:mod:`lsq_calib.observability`; ``None`` when not checked).
     covariance_method : how the covariance was corrected for correlated pixels.
     stages : every LM stage in order, with status and cost history.
     converged : the last level ended by the extrinsic tolerance (not by ``max_rounds``).
@@ -361,6 +372,7 @@ class CalibrationResult:
     std_translation_m: np.ndarray
     std_rotation_deg: np.ndarray
     eigen: EigenReport | None
+    geometric_support: GeometricSupport | None
     covariance_method: str
     stages: tuple[StageRecord, ...]
     converged: bool
@@ -657,9 +669,13 @@ def calibrate(
         report: EigenReport | None = eigen_report(covariance)
         std = report.std
         warnings += report.warnings
+        support = _geometric_support(last_terms, last_appearance, covariance, config)
+        if support is not None:
+            warnings += support.warnings
     except DegenerateError as exc:
         # e.g. fewer image samples than observed colours: the extrinsic's marginal is undefined
         covariance, covariance_method, report, std = np.full((6, 6), np.nan), "none", None, np.full(6, np.nan)
+        support = None
         warnings.append(f"no covariance: {exc}")
     timings["covariance"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t_start
@@ -680,6 +696,7 @@ def calibrate(
         std_translation_m=std[:3],
         std_rotation_deg=std[3:],
         eigen=report,
+        geometric_support=support,
         covariance_method=covariance_method,
         stages=tuple(stages),
         converged=converged,
@@ -811,6 +828,26 @@ def _round_image_terms(problem: _Problem, proxy: GaussianProxy, blocks: dict[str
     terms = [Term(block, weight=w, loss=config.loss, f_scale=config.f_scale, name="photometric"),
              Term(ExposureGaugeResidual(proxy, frames[0]), weight=1e3, name="exposure_gauge")]
     return terms + level_terms, blocks
+
+
+def _geometric_support(terms: list[Term], result: SolveResult, covariance: np.ndarray,
+                       config: CalibrationConfig) -> GeometricSupport | None:
+    """The geometric share of the extrinsic information, or ``None`` (check off, no photo-consistency)."""
+    if config.min_geometric_fraction <= 0:
+        return None
+    information = extrinsic_information(terms, result)
+    if information is None:
+        return None
+    try:
+        support = geometric_support(*information, covariance, config.min_geometric_fraction)
+    except DegenerateError as exc:
+        log.info("no geometric-support check: %s", exc)
+        return None
+    log.info("geometric share of the extrinsic information per direction (smallest first): %s",
+             np.array2string(support.fractions, precision=2))
+    for line in support.warnings:
+        log.warning("%s", line)
+    return support
 
 
 def _covariance_groups(terms: list[Term], result: SolveResult, config: CalibrationConfig) -> np.ndarray:

@@ -432,7 +432,8 @@ class EigenReport:
         return "\n".join(lines)
 
 
-def _describe(v: np.ndarray, names: Sequence[str]) -> str:
+def describe_direction(v: np.ndarray, names: Sequence[str]) -> str:
+    """``+0.98 rho_x +0.20 rho_z``: the entries of unit direction ``v`` of at least 0.1, largest first."""
     order = np.argsort(-np.abs(v))
     parts = [f"{v[i]:+.2f} {names[i]}" for i in order if abs(v[i]) >= 0.1]
     return " ".join(parts)
@@ -498,14 +499,14 @@ def eigen_report(
         d = displacements[:, j]
         moves = ", ".join(f"{names[i]} {d[i]:+.3g} {disp_units[i]}" for i in np.argsort(-np.abs(V[:, j])) if abs(V[i, j]) >= 0.1)
         warnings.append(
-            f"poorly constrained direction {_describe(V[:, j], names)} (in threshold units): "
+            f"poorly constrained direction {describe_direction(V[:, j], names)} (in threshold units): "
             f"1-sigma is {np.sqrt(lam[j]):.3g}x the thresholds ({moves}); the data (motion, scene) "
             f"do not constrain it"
         )
     if cond > max_condition:
         warnings.append(
             f"normalised covariance condition number {cond:.3g} exceeds {max_condition:.3g}: direction "
-            f"{_describe(V[:, 0], names)} is much less constrained than {_describe(V[:, -1], names)}"
+            f"{describe_direction(V[:, 0], names)} is much less constrained than {describe_direction(V[:, -1], names)}"
         )
     for w in warnings:
         logger.warning("%s", w)

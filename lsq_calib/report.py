@@ -160,6 +160,20 @@ def _eigen_dict(eigen: Any) -> dict[str, Any] | None:
     }
 
 
+def _support_dict(support: Any) -> dict[str, Any] | None:
+    if support is None:
+        return None
+    return {
+        "fractions": support.fractions,
+        "fractions_note": "share of the extrinsic information along each direction that survives a slide of the "
+        "texture along the surfaces (ascending); below min_fraction the scene geometry does not observe it",
+        "directions_columns": support.directions,
+        "displacements_1sigma_without_slide_columns": support.displacements,
+        "unobserved": list(support.unobserved),
+        "min_fraction": support.min_fraction,
+    }
+
+
 def result_dict(result: Any, run_info: dict[str, Any] | None = None) -> dict[str, Any]:
     """The content of ``result.json`` for a :class:`~lsq_calib.calibrate.CalibrationResult`.
 
@@ -203,6 +217,7 @@ def result_dict(result: Any, run_info: dict[str, Any] | None = None) -> dict[str
             "std_rotation_deg": {"x": std_r[0], "y": std_r[1], "z": std_r[2]},
         },
         "eigen": _eigen_dict(result.eigen),
+        "geometric_support": _support_dict(result.geometric_support),
         "warnings": list(result.warnings),
         "errors_vs_ground_truth": errors,
         "pose_source": result.pose_source,

@@ -1,12 +1,15 @@
-"""The reported covariance of calibrate() against the true error (slow: about 20 short runs).
+"""The reported covariance of calibrate() against the true error (slow: about 20 short runs, each
+on its own draw of pixel and LiDAR range noise), and the check for directions it cannot show.
 
 A reduced schedule keeps the runs short (the full-resolution level alone, 10 frames, one round
-of 15 LM iterations, starts 0.5 deg / 5 cm from the truth; 40-50 s a run here): the covariance
+of 15 LM iterations, starts 0.5 deg / 5 cm from the truth; 25-50 s a run here, plus 10 s to
+render each noise draw): the covariance
 describes the estimate the schedule returns, so its honesty can be checked on any schedule that
 converges. Half resolution alone is no longer such a schedule: with contour views dropped on the
 sharp synthetic map it keeps too few photo-consistency views (sigma_z 5 cm, flagged poorly
 constrained) for the question to mean much.
 """
+import shutil
 from dataclasses import replace
 
 import numpy as np
@@ -21,13 +24,22 @@ SHORT = replace(CalibrationConfig(), pyramid_scales=(1.0,), max_rounds=1, appear
 N_RUNS = 20
 
 
+#: Sensor noise of the Monte-Carlo draws (the "realistic" preset's): the default scene itself has none.
+NOISE = dict(pixel_noise_sigma=2.0, lidar_range_noise_m=0.02)
+
+
 @pytest.fixture(scope="module")
-def default_runs():
-    """(errors (N, 6), sigmas (N, 6), warnings per run) of N seeded starts and sampling seeds."""
-    seq = load_synthetic()
+def default_runs(tmp_path_factory):
+    """(errors (N, 6), sigmas (N, 6), warnings per run) of N seeded starts, each on its own noise
+    draw (pixel and LiDAR range noise, ``noise_seed``) of the default scene. The draws (45 MB
+    each) are rendered into a temporary folder and removed after their run, not cached."""
+    truth = load_synthetic().T_cam_lidar_gt
     errors, sigmas, warnings = [], [], []
-    for k, T0 in enumerate(sample_initial_extrinsics(seq.T_cam_lidar_gt, 0.5, 0.05, N_RUNS, seed=123)):
+    for k, T0 in enumerate(sample_initial_extrinsics(truth, 0.5, 0.05, N_RUNS, seed=123)):
+        draw = tmp_path_factory.mktemp(f"noise_draw_{k}")
+        seq = load_synthetic(replace(PRESETS["default"], noise_seed=k + 1, **NOISE), cache_dir=draw)
         res = calibrate(seq, replace(SHORT, seed=k), T0)
+        shutil.rmtree(draw)
         errors.append(se3_log(seq.T_cam_lidar_gt @ se3_inverse(res.T_cam_lidar)))
         sigmas.append(np.sqrt(np.diag(res.covariance)))
         warnings.append(res.warnings)
@@ -36,11 +48,12 @@ def default_runs():
 
 @pytest.mark.slow
 def test_true_error_lies_within_two_sigma_in_most_runs(default_runs):
-    """Issue 5 asks: the true error within 2 sigma on each axis in at least 80 % of the runs, and
-    sigma at most 5x the RMS error. Measured (20 runs, 2026-12-15): within 2 sigma 1.0, 1.0,
-    1.0, 1.0, 0.95, 1.0 (tx ty tz rx ry rz); median sigma / RMS error 1.39, 2.68, 2.01, 1.01,
-    1.07, 5.14. The asserts guard the issue's 80 % and sigma between half and ten times the RMS
-    error (the issue's 5x holds on five axes and is missed by a hair on rz; printed with -s).
+    """Issue 5 asks: over seeded starts and noise draws, the true error within 2 sigma on each axis
+    in at least 80 % of the runs, and sigma at most 5x the RMS error; asserted as asked. Measured
+    (20 runs, 2026-12-15): within 2 sigma 1.0, 1.0, 1.0, 1.0, 0.95, 1.0 (tx ty tz rx ry rz);
+    median sigma / RMS error 1.34, 2.13, 1.64, 0.99, 0.99, 4.15 (printed with -s). On one noise
+    realisation for all runs (before noise draws: the default scene is noise-free) rz read 5.1:
+    the error of a single draw is one sample of the spread the covariance describes.
     """
     errors, sigmas, _ = default_runs
     assert np.all(np.isfinite(sigmas))
@@ -48,7 +61,7 @@ def test_true_error_lies_within_two_sigma_in_most_runs(default_runs):
     ratio = np.median(sigmas, axis=0) / np.sqrt(np.mean(errors**2, axis=0))
     print(f"within 2 sigma (tx ty tz rx ry rz): {np.round(within, 2)}; median sigma / RMS error: {np.round(ratio, 2)}")
     assert np.all(within >= 0.8), f"fraction within 2 sigma per axis (tx ty tz rx ry rz): {within}"
-    assert np.all((ratio >= 0.5) & (ratio <= 10.0)), f"median sigma / RMS error per axis: {ratio}"
+    assert np.all((ratio >= 0.5) & (ratio <= 5.0)), f"median sigma / RMS error per axis: {ratio}"
 
 
 @pytest.mark.slow
@@ -58,19 +71,22 @@ def test_street_scene_flags_no_direction(default_runs):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, raises=AssertionError, reason=(
-    "known defect (issue 5, 2026-12-15): on the straight open road the edge term is switched off "
-    "(its points lie in 2 world cells) and photo-consistency alone has a minimum far from the truth "
-    "along the direction of travel: this short run ends 19 cm off with sigma_z 7.7 mm and no flag "
-    "(with views limited to 1.5x depth: 11 cm, and 4 rounds converge 20 cm off). A covariance "
-    "measures precision, not this bias"))
 def test_straight_flat_scene_flags_a_poorly_constrained_direction():
     """The issue's check: on the straight, flat scene the result flags the poorly constrained
-    direction, which moves the translation by more than the 5 cm threshold."""
+    direction. The covariance cannot: photo-consistency has a minimum about 19 cm along the
+    direction of travel there (the views' blur disagreement, not geometry), with sigma_z 8 mm.
+    The geometric check does: measured fractions 5e-6 (rho_x, with some rho_z) and 5e-4 (rho_z),
+    the two translations parallel to the road, against at least 5e-3 on the street and KITTI."""
     seq = load_synthetic(PRESETS["degenerate_straight"])
     T0 = perturb_extrinsic(seq.T_cam_lidar_gt, 0.5, 0.05, np.random.default_rng(0))
     res = calibrate(seq, SHORT, T0)
-    assert res.eigen is not None and res.eigen.poorly_constrained
-    assert any("poorly constrained direction" in w for w in res.warnings)
-    weakest = res.eigen.displacements[:, 0]
-    assert np.abs(weakest[:3]).max() > 0.05
+    support = res.geometric_support
+    assert support is not None and len(support.unobserved) >= 1
+    assert any("poorly constrained direction" in w and "scene geometry" in w for w in res.warnings)
+    flagged = support.directions[:, list(support.unobserved)]
+    # translations within the road plane (camera x across, z along): no rotation, no height
+    assert np.abs(flagged[[0, 2]]).max(axis=0).min() > 0.9
+    assert np.abs(flagged[[1, 3, 4, 5]]).max() < 0.3
+    # the error along the direction of travel lies within what the check reports without the slide
+    error = se3_log(seq.T_cam_lidar_gt @ se3_inverse(res.T_cam_lidar))
+    assert abs(error[2]) < 2.0 * np.abs(support.displacements[2, list(support.unobserved)]).max()

@@ -117,7 +117,7 @@ def _fake_result(covariance: np.ndarray, with_gt: bool) -> CalibrationResult:
     stage = StageRecord("geometry", 0.5, 0, 2, "ok", 2, 10.0, 5.0, (10.0, 7.0, 5.0), 0.0, 0.0, 0.1)
     return CalibrationResult(
         T_cam_lidar=T_est, T_lidar_cam=se3_inverse(T_est), covariance=covariance,
-        std_translation_m=std[:3], std_rotation_deg=std[3:], eigen=report,
+        std_translation_m=std[:3], std_rotation_deg=std[3:], eigen=report, geometric_support=None,
         covariance_method="sandwich" if finite else "none", stages=(stage,), converged=True,
         active_terms=("sparse_depth", "photometric"), T_cam_lidar_init=T_init, pose_source="poses.txt",
         error=calibration_error(T_est, T_gt) if with_gt else None,
