@@ -43,12 +43,12 @@ import numpy as np
 
 from .camera import Camera
 from .covariance import EigenReport, block_covariance, eigen_report
-from .observability import MIN_GEOMETRIC_FRACTION, GeometricSupport, extrinsic_information, geometric_support
 from .datasets.base import Sequence
 from .errors import ConfigError, DegenerateError
 from .geometry import rotation_angle_deg, se3_inverse, transform_points
 from .metrics import CalibrationError, calibration_error
 from .mapping import surface_thickness
+from .observability import MIN_GEOMETRIC_FRACTION, GeometricSupport, extrinsic_information, geometric_support
 from .proxy import GaussianProxy, ProxyConfig, build_proxy
 from .render import RenderConfig
 from .residuals import (
@@ -198,8 +198,9 @@ class CalibrationConfig:
     min_geometric_fraction : flag directions of the extrinsic whose photo-consistency information
         is geometric (survives a slide of the texture along the surfaces,
         :mod:`lsq_calib.observability`) for less than this fraction (0 disables the check).
-        Measured smallest fractions: straight open road 4e-6 and 5e-4 (flagged), synthetic street
-        5e-3 to 8e-3, KITTI sample 5e-3.
+        Measured smallest fractions: straight open road 5e-6 and 5e-4 (flagged), synthetic street
+        5e-3 (short run; none of the 20 short covariance runs flagged), KITTI sample about 1e-2
+        (six benchmark runs, none flagged).
     covariance_cell_m : edge of the world cells that group the photo-consistency observations
         and the edge points for the sandwich (all views of the Gaussians in a cell, all frames'
         edge points in a cell, are one group), m.
@@ -844,7 +845,7 @@ def _geometric_support(terms: list[Term], result: SolveResult, covariance: np.nd
         log.info("no geometric-support check: %s", exc)
         return None
     log.info("geometric share of the extrinsic information per direction (smallest first): %s",
-             np.array2string(support.fractions, precision=2))
+             " ".join(f"{f:.2g}" for f in support.fractions))
     for line in support.warnings:
         log.warning("%s", line)
     return support

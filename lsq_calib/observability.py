@@ -12,9 +12,10 @@ disc (the texture sliding along the surface), and compare the information left w
 one, direction by direction (generalised eigenvalues ``H_geometric v = f H_image v``). A camera
 translation parallel to every surface, on a drive without rotation, moves every view of every
 surface point by one common slide: its fraction ``f`` is zero up to the few structures that
-break the symmetry. Measured fractions (smallest of six): straight open road 4e-6 (next 5e-4);
-synthetic street 5e-3 to 8e-3; KITTI sample 5e-3. Terms without such a nuisance (edge
-alignment) count as geometric in both matrices.
+break the symmetry. Measured fractions (smallest of six): straight open road 5e-6 (next 5e-4);
+synthetic street 5e-3; KITTI sample about 1e-2. Both matrices count only Gaussians seen in at
+least 4 views (the slide takes two of a Gaussian's degrees of freedom). Terms without such a
+nuisance (edge alignment) count as geometric in both.
 """
 from __future__ import annotations
 

@@ -76,7 +76,7 @@ def test_straight_flat_scene_flags_a_poorly_constrained_direction():
     direction. The covariance cannot: photo-consistency has a minimum about 19 cm along the
     direction of travel there (the views' blur disagreement, not geometry), with sigma_z 8 mm.
     The geometric check does: measured fractions 5e-6 (rho_x, with some rho_z) and 5e-4 (rho_z),
-    the two translations parallel to the road, against at least 5e-3 on the street and KITTI."""
+    the two translations parallel to the road, against 5e-3 on the street and about 1e-2 on KITTI."""
     seq = load_synthetic(PRESETS["degenerate_straight"])
     T0 = perturb_extrinsic(seq.T_cam_lidar_gt, 0.5, 0.05, np.random.default_rng(0))
     res = calibrate(seq, SHORT, T0)
