@@ -315,10 +315,17 @@ def robust_information(result: SolveResult) -> tuple[Matrix, np.ndarray, bool]:
             "curvature-corrected one"
         )
         return info.H, rho1, False
-    ratio = np.divide(psi1, rho1, out=np.zeros_like(psi1), where=rho1 > 0)
-    J = sp.csr_array(info.jacobian)
-    Jc = sp.csr_array((J.data * np.repeat(np.sqrt(ratio), np.diff(J.indptr)), J.indices, J.indptr), shape=J.shape)
+    Jc = curvature_jacobian(result)
     return sp.csr_array(Jc.T @ Jc), psi1, True
+
+
+def curvature_jacobian(result: SolveResult) -> sp.csr_array:
+    """(m, n) ``sqrt(psi') w J``: the kept Jacobian with the IRLS factor ``sqrt(rho')`` replaced
+    by the curvature one, so that its Gram matrix is the M-estimator information ``B``."""
+    rho1, psi1 = result.robust_weights, result.robust_curvature
+    ratio = np.divide(psi1, rho1, out=np.zeros_like(psi1), where=rho1 > 0)
+    J = sp.csr_array(result.information.jacobian)
+    return sp.csr_array((J.data * np.repeat(np.sqrt(ratio), np.diff(J.indptr)), J.indices, J.indptr), shape=J.shape)
 
 
 def block_covariance(

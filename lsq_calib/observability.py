@@ -24,9 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
-import scipy.sparse as sp
 
-from .covariance import POSE_NAMES, POSE_THRESHOLDS, describe_direction
+from .covariance import POSE_NAMES, POSE_THRESHOLDS, curvature_jacobian, describe_direction
 from .errors import DegenerateError
 from .residuals.base import EXTRINSIC
 from .residuals.photo_consistency import PhotoConsistencyResidual
@@ -119,25 +118,24 @@ def geometric_support(H_image: np.ndarray, H_geometric: np.ndarray, covariance: 
 def extrinsic_information(terms: Sequence[Term], result: SolveResult) -> tuple[np.ndarray, np.ndarray] | None:
     """``(H_image, H_geometric)`` (6, 6) of ``terms`` at ``result``, or ``None`` without photo-consistency.
 
-    Robust weights are the curvature ones (``w^2 psi'``, clipped at 0) of the final solve; the
-    other terms' extrinsic information comes from the solve's kept Jacobian.
+    Robust weights are the curvature ones (``w^2 psi'``) of the final solve, as in the
+    covariance; the other terms' extrinsic information comes from the solve's kept Jacobian
+    (:func:`~lsq_calib.covariance.curvature_jacobian`).
     """
     H_image = np.zeros((6, 6))
     H_geometric = np.zeros((6, 6))
     info = result.information
+    J_curvature = curvature_jacobian(result) if info.jacobian is not None else None
     have_photo = False
     for term in terms:
         rows = result.term_slices[term.name]
-        psi = np.clip(result.robust_curvature[rows], 0.0, None)
-        weights = result.weights[rows] ** 2 * psi
         if isinstance(term.block, PhotoConsistencyResidual):
             have_photo = True
+            weights = result.weights[rows] ** 2 * result.robust_curvature[rows]
             H_image += term.block.extrinsic_information(result.values, weights, slide=False, min_views=4)
             H_geometric += term.block.extrinsic_information(result.values, weights, slide=True, min_views=4)
-        elif EXTRINSIC in term.block.parameter_names and info.jacobian is not None:
-            J = sp.csr_array(info.jacobian)[rows][:, info.block_slices[EXTRINSIC]].toarray()
-            rho = result.robust_weights[rows]
-            J *= np.sqrt(np.divide(psi, rho, out=np.zeros_like(psi), where=rho > 0))[:, None]
+        elif EXTRINSIC in term.block.parameter_names and J_curvature is not None:
+            J = J_curvature[rows][:, info.block_slices[EXTRINSIC]].toarray()
             H = J.T @ J
             H_image += H
             H_geometric += H
