@@ -132,8 +132,9 @@ def extrinsic_information(terms: Sequence[Term], result: SolveResult) -> tuple[n
         if isinstance(term.block, PhotoConsistencyResidual):
             have_photo = True
             weights = result.weights[rows] ** 2 * result.robust_curvature[rows]
-            H_image += term.block.extrinsic_information(result.values, weights, slide=False, min_views=4)
-            H_geometric += term.block.extrinsic_information(result.values, weights, slide=True, min_views=4)
+            H_i, H_g = term.block.extrinsic_information(result.values, weights, min_views=4)
+            H_image += H_i
+            H_geometric += H_g
         elif EXTRINSIC in term.block.parameter_names and J_curvature is not None:
             J = J_curvature[rows][:, info.block_slices[EXTRINSIC]].toarray()
             H = J.T @ J

@@ -301,14 +301,13 @@ def test_extrinsic_information_eliminates_colours_and_the_texture_slide():
         N = N[:, np.any(W * N != 0, axis=0)]  # the kept Gaussians' nuisances
         return J_xi.T @ (W * J_xi) - J_xi.T @ (W * N) @ np.linalg.solve(N.T @ (W * N), N.T @ (W * J_xi))
 
-    H_image = block.extrinsic_information(values, w, slide=False, min_views=4)
-    H_geometric = block.extrinsic_information(values, w, slide=True, min_views=4)
+    H_image, H_geometric = block.extrinsic_information(values, w, min_views=4)
     assert 0 < np.count_nonzero(w_kept) < len(w)
     np.testing.assert_allclose(H_image, schur(J_c), rtol=1e-8, atol=1e-8 * np.abs(H_image).max())
     np.testing.assert_allclose(H_geometric, schur(np.hstack([J_c, J_mu @ B])), rtol=1e-7, atol=1e-8 * np.abs(H_image).max())
     assert np.linalg.eigvalsh(H_image - H_geometric).min() > -1e-9 * np.abs(H_image).max()
     with pytest.raises(ConfigError):
-        block.extrinsic_information(values, w[:-1], slide=False)
+        block.extrinsic_information(values, w[:-1])
 
 
 def test_translation_parallel_to_a_plane_is_flagged_on_a_drive_without_rotation():
@@ -319,8 +318,7 @@ def test_translation_parallel_to_a_plane_is_flagged_on_a_drive_without_rotation(
 
     block, values, _ = _sliding_plane_setup()
     w = np.ones(block.n_residuals)
-    H_image = block.extrinsic_information(values, w, slide=False, min_views=4)
-    H_geometric = block.extrinsic_information(values, w, slide=True, min_views=4)
+    H_image, H_geometric = block.extrinsic_information(values, w, min_views=4)
     # the colours alone leave information in the plane (rho_x, rho_y); the slide removes all of it
     assert np.linalg.eigvalsh(H_image[:2, :2]).min() > 1e-2 * H_image[2, 2]
     assert np.abs(np.linalg.eigvalsh(H_geometric[:2, :2])).max() < 1e-6 * np.linalg.eigvalsh(H_image[:2, :2]).min()

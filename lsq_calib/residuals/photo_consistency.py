@@ -309,25 +309,26 @@ class PhotoConsistencyResidual:
         return r, jac
 
     def extrinsic_information(self, values: Mapping[str, np.ndarray], row_weights: np.ndarray,
-                              slide: bool, min_views: int = 1) -> np.ndarray:
-        """(6, 6) information of this block on ``T_cam_lidar`` with per-Gaussian nuisances eliminated.
+                              min_views: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """(6, 6) information of this block on ``T_cam_lidar``, per-Gaussian nuisances eliminated:
+        ``(H_image, H_geometric)``.
 
-        Each Gaussian's colour is eliminated (a Schur complement per Gaussian, exposures held
-        fixed). With ``slide`` its centre may also slide within its disc plane (the two largest
-        axes): the texture sliding along the surface. Under an extrinsic change whose effect on
-        every view of a surface point is one common slide along that surface (camera translation
-        parallel to a plane, on a drive without rotation), a consistent texture explains every
-        view again, so what information remains is the part the scene geometry and motion
-        provide; the rest comes from how the views' images disagree (for instance in sharpness).
+        ``H_image``: each Gaussian's colour eliminated (a Schur complement per Gaussian, exposures
+        held fixed). ``H_geometric``: its centre may also slide within its disc plane (the two
+        largest axes), the texture sliding along the surface. Under an extrinsic change whose
+        effect on every view of a surface point is one common slide along that surface (camera
+        translation parallel to a plane, on a drive without rotation), a consistent texture
+        explains every view again, so what ``H_geometric`` keeps is the part the scene geometry
+        and motion provide; the rest comes from how the views' images disagree (for instance in
+        sharpness). The slide takes two more degrees of freedom: a Gaussian seen in three views
+        has none left in ``H_geometric``.
 
         Parameters
         ----------
         values : block values at the linearisation point.
         row_weights : (K,) weight of each residual's square in the information (``w^2 psi'``).
-        slide : also eliminate the in-plane slide of each Gaussian's centre (two more degrees of
-            freedom: a Gaussian seen in three views then has none left).
-        min_views : only Gaussians with at least this many observations inside the image count
-            (compare ``slide`` on and off over the same Gaussians with 4).
+        min_views : only Gaussians with at least this many observations inside the image count,
+            in both matrices (4 compares them over Gaussians that keep a degree of freedom).
         """
         r, jac = self.evaluate(values, True, {EXTRINSIC, "means", "colors"})
         K = len(r)
@@ -338,18 +339,16 @@ class PhotoConsistencyResidual:
         w = np.where(views[self.obs.gaussian] >= min_views, w, 0.0)
         J_xi = np.asarray(jac[EXTRINSIC])
         d_colour = np.asarray(jac["colors"].sum(axis=1)).ravel()  # one entry per row: -a_t
-        nuisance = d_colour[:, None]
-        if slide:
-            proxy = proxy_from_values(self.template, values)
-            g = self.obs.gaussian
-            R_world_gaussian = so3_exp(proxy.rotations[g])
-            in_plane = np.argsort(-proxy.log_scales[g], axis=1)[:, :2]
-            B = np.take_along_axis(R_world_gaussian, in_plane[:, None, :], axis=2)  # (K, 3, 2)
-            J_mu = jac["means"].tocsr()
-            d_mu = np.zeros((K, 3))
-            d_mu[np.repeat(np.arange(K), np.diff(J_mu.indptr)), J_mu.indices % 3] = J_mu.data
-            nuisance = np.column_stack([nuisance, np.einsum("kj,kjl->kl", d_mu, B)])
-        _, gaussian_of_row = np.unique(self.obs.gaussian, return_inverse=True)
+        proxy = proxy_from_values(self.template, values)
+        g = self.obs.gaussian
+        R_world_gaussian = so3_exp(proxy.rotations[g])
+        in_plane = np.argsort(-proxy.log_scales[g], axis=1)[:, :2]
+        B = np.take_along_axis(R_world_gaussian, in_plane[:, None, :], axis=2)  # (K, 3, 2)
+        J_mu = jac["means"].tocsr()
+        d_mu = np.zeros((K, 3))
+        d_mu[np.repeat(np.arange(K), np.diff(J_mu.indptr)), J_mu.indices % 3] = J_mu.data
+        nuisance = np.column_stack([d_colour, np.einsum("kj,kjl->kl", d_mu, B)])  # colour, slide (2)
+        _, gaussian_of_row = np.unique(g, return_inverse=True)
         per_gaussian = sp.csr_array((np.ones(K), (gaussian_of_row, np.arange(K))))
 
         def summed(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
@@ -359,9 +358,15 @@ class PhotoConsistencyResidual:
 
         H_xx = J_xi.T @ (w[:, None] * J_xi)
         H_xn = summed(J_xi, nuisance)
-        H_nn_inv = np.linalg.pinv(summed(nuisance, nuisance), rcond=1e-9, hermitian=True)
-        H = H_xx - np.einsum("gik,gkl,gjl->ij", H_xn, H_nn_inv, H_xn)
-        return 0.5 * (H + H.T)
+        H_nn = summed(nuisance, nuisance)
+
+        def reduced(n: int) -> np.ndarray:
+            """H_xx minus what the first ``n`` nuisance columns of every Gaussian explain."""
+            inv = np.linalg.pinv(H_nn[:, :n, :n], rcond=1e-9, hermitian=True)
+            H = H_xx - np.einsum("gik,gkl,gjl->ij", H_xn[:, :, :n], inv, H_xn[:, :, :n])
+            return 0.5 * (H + H.T)
+
+        return reduced(1), reduced(3)
 
     def sample_groups(self, tile_px: int) -> np.ndarray:
         """Group id (K,) of every observation: one group per world cell of edge ``group_cell_m``.
