@@ -19,15 +19,17 @@ nuisance (edge alignment) count as geometric in both.
 """
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
+import scipy.sparse as sp
 
 from .covariance import POSE_NAMES, POSE_THRESHOLDS, curvature_jacobian, describe_direction
-from .errors import DegenerateError
-from .residuals.base import EXTRINSIC
+from .errors import ConfigError, DegenerateError
+from .geometry import so3_exp
+from .residuals.base import EXTRINSIC, proxy_from_values
 from .residuals.photo_consistency import PhotoConsistencyResidual
 from .solver import SolveResult, Term
 
@@ -132,7 +134,7 @@ def extrinsic_information(terms: Sequence[Term], result: SolveResult) -> tuple[n
         if isinstance(term.block, PhotoConsistencyResidual):
             have_photo = True
             weights = result.weights[rows] ** 2 * result.robust_curvature[rows]
-            H_i, H_g = term.block.extrinsic_information(result.values, weights, min_views=4)
+            H_i, H_g = photo_consistency_information(term.block, result.values, weights, min_views=4)
             H_image += H_i
             H_geometric += H_g
         elif EXTRINSIC in term.block.parameter_names and J_curvature is not None:
@@ -141,3 +143,64 @@ def extrinsic_information(terms: Sequence[Term], result: SolveResult) -> tuple[n
             H_image += H
             H_geometric += H
     return (H_image, H_geometric) if have_photo else None
+
+
+def photo_consistency_information(block: PhotoConsistencyResidual, values: Mapping[str, np.ndarray],
+                                  row_weights: np.ndarray, min_views: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """(6, 6) information of a photo-consistency block on ``T_cam_lidar``, per-Gaussian nuisances eliminated:
+    ``(H_image, H_geometric)``.
+
+    ``H_image``: each Gaussian's colour eliminated (a Schur complement per Gaussian, exposures
+    held fixed). ``H_geometric``: its centre may also slide within its disc plane (the two
+    largest axes), the texture sliding along the surface. Under an extrinsic change whose
+    effect on every view of a surface point is one common slide along that surface (camera
+    translation parallel to a plane, on a drive without rotation), a consistent texture
+    explains every view again, so what ``H_geometric`` keeps is the part the scene geometry
+    and motion provide; the rest comes from how the views' images disagree (for instance in
+    sharpness). The slide takes two more degrees of freedom: a Gaussian seen in three views
+    has none left in ``H_geometric``.
+
+    Parameters
+    ----------
+    values : block values at the linearisation point.
+    row_weights : (K,) weight of each residual's square in the information (``w^2 psi'``).
+    min_views : only Gaussians with at least this many observations inside the image count,
+        in both matrices (4 compares them over Gaussians that keep a degree of freedom).
+    """
+    r, jac = block.evaluate(values, True, {EXTRINSIC, "means", "colors"})
+    K = len(r)
+    w = np.asarray(row_weights, dtype=float).ravel()
+    if w.size != K:
+        raise ConfigError(f"row_weights has {w.size} entries, expected {K}")
+    g = block.obs.gaussian
+    views = np.bincount(g, weights=block.in_front(values).astype(float))
+    w = np.where(views[g] >= min_views, w, 0.0)
+    J_xi = np.asarray(jac[EXTRINSIC])
+    d_colour = np.asarray(jac["colors"].sum(axis=1)).ravel()  # one entry per row: -a_t
+    proxy = proxy_from_values(block.template, values)
+    R_world_gaussian = so3_exp(proxy.rotations[g])
+    in_plane = np.argsort(-proxy.log_scales[g], axis=1)[:, :2]
+    B = np.take_along_axis(R_world_gaussian, in_plane[:, None, :], axis=2)  # (K, 3, 2)
+    J_mu = jac["means"].tocsr()
+    d_mu = np.zeros((K, 3))
+    d_mu[np.repeat(np.arange(K), np.diff(J_mu.indptr)), J_mu.indices % 3] = J_mu.data
+    nuisance = np.column_stack([d_colour, np.einsum("kj,kjl->kl", d_mu, B)])  # colour, slide (2)
+    _, gaussian_of_row = np.unique(g, return_inverse=True)
+    per_gaussian = sp.csr_array((np.ones(K), (gaussian_of_row, np.arange(K))))
+
+    def summed(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+        """(n_gaussians, a, b) per-Gaussian sums of ``w x y^T``."""
+        outer = (w[:, None, None] * X[:, :, None] * Y[:, None, :]).reshape(K, -1)
+        return np.asarray(per_gaussian @ outer).reshape(-1, X.shape[1], Y.shape[1])
+
+    H_xx = J_xi.T @ (w[:, None] * J_xi)
+    H_xn = summed(J_xi, nuisance)
+    H_nn = summed(nuisance, nuisance)
+
+    def reduced(n: int) -> np.ndarray:
+        """H_xx minus what the first ``n`` nuisance columns of every Gaussian explain."""
+        inv = np.linalg.pinv(H_nn[:, :n, :n], rcond=1e-9, hermitian=True)
+        H = H_xx - np.einsum("gik,gkl,gjl->ij", H_xn[:, :, :n], inv, H_xn[:, :, :n])
+        return 0.5 * (H + H.T)
+
+    return reduced(1), reduced(3)

@@ -512,56 +512,19 @@ def factorize_spd(
     ------
     numpy.linalg.LinAlgError : when ``A`` is singular or not positive definite.
     """
-    n = A.shape[0]
-
-    def dense_solver() -> tuple[SpdSolve, str]:
-        dense = A.toarray() if sp.issparse(A) else np.asarray(A, dtype=float)
-        factor = scipy.linalg.cho_factor(dense, lower=True, check_finite=False)
-        return (lambda B: scipy.linalg.cho_solve(factor, B, check_finite=False)), "dense"
-
     if method == "dense" or (method == "auto" and not sp.issparse(A)):
-        return dense_solver()
+        return _dense_solver(A)
     A = sp.csr_array(A)
     A.sum_duplicates()
     if method == "cg":
-        diag = A.diagonal()
-        if np.any(diag <= 0):
-            raise np.linalg.LinAlgError("non-positive diagonal entry in an SPD system")
-        precond = scipy.sparse.linalg.LinearOperator((n, n), matvec=lambda v: v / diag, dtype=float)
-
-        def cg_solve(B: np.ndarray) -> np.ndarray:
-            B2 = B.reshape(n, -1)
-            out = np.empty_like(B2, dtype=float)
-            for j in range(B2.shape[1]):
-                x, info = scipy.sparse.linalg.cg(A, B2[:, j], rtol=cg_rtol, maxiter=cg_maxiter, M=precond)
-                if info != 0:
-                    # An inexact step is fine for LM (the gain ratio judges it); say so quietly.
-                    logger.debug("CG did not reach rtol=%g in %s iterations", cg_rtol, info)
-                out[:, j] = x
-            return out.reshape(B.shape)
-
-        return cg_solve, "cg"
+        return _cg_solver(A, cg_rtol, cg_maxiter), "cg"
     if method == "auto":
-        coo = A.tocoo()
-        offdiag = (coo.row != coo.col) & (coo.data != 0)
-        if not np.any(offdiag):
-            diag = A.diagonal()
-            if np.any(diag <= 0):
-                raise np.linalg.LinAlgError("non-positive diagonal entry in an SPD system")
-            inv_diag = 1.0 / diag
-            return (lambda B: B * inv_diag.reshape((n,) + (1,) * (B.ndim - 1))), "diagonal"
-        n_comp, labels = scipy.sparse.csgraph.connected_components(A, directed=False)
-        if np.bincount(labels).max() <= block_diagonal_max:
-            return _block_diagonal_solver(A, labels, n_comp), "block_diagonal"
-        if n <= dense_max_size:
-            return dense_solver()
+        structured = _structured_solver(A, block_diagonal_max, dense_max_size)
+        if structured is not None:
+            return structured
     if method in ("auto", "splu") and peel_dense_rows:
-        row_nnz = np.diff(A.indptr)
-        # dense relative to the matrix, or to its typical row (per-frame exposures seen by
-        # thousands of otherwise uncoupled colours: SuperLU took minutes on that arrow)
-        typical = float(np.median(row_nnz)) if n else 0.0
-        dense_rows = np.flatnonzero(row_nnz > max(block_diagonal_max, min(_DENSE_ROW_FRACTION * n, 50.0 * typical)))
-        if 0 < dense_rows.size <= _MAX_DENSE_ROWS and dense_rows.size < n // 2:
+        dense_rows = _dense_rows(A, block_diagonal_max)
+        if dense_rows is not None:
             return _arrow_solver(
                 A, dense_rows, method, block_diagonal_max=block_diagonal_max, dense_max_size=dense_max_size
             )
@@ -572,6 +535,70 @@ def factorize_spd(
     except RuntimeError as exc:  # SuperLU reports exact singularity this way
         raise np.linalg.LinAlgError(str(exc)) from exc
     return lu.solve, "splu"
+
+
+def _dense_solver(A: np.ndarray | sp.sparray | sp.spmatrix) -> tuple[SpdSolve, str]:
+    """Dense Cholesky."""
+    dense = A.toarray() if sp.issparse(A) else np.asarray(A, dtype=float)
+    factor = scipy.linalg.cho_factor(dense, lower=True, check_finite=False)
+    return (lambda B: scipy.linalg.cho_solve(factor, B, check_finite=False)), "dense"
+
+
+def _positive_diagonal(A: sp.csr_array) -> np.ndarray:
+    diag = A.diagonal()
+    if np.any(diag <= 0):
+        raise np.linalg.LinAlgError("non-positive diagonal entry in an SPD system")
+    return diag
+
+
+def _cg_solver(A: sp.csr_array, cg_rtol: float, cg_maxiter: int | None) -> SpdSolve:
+    """Jacobi-preconditioned conjugate gradients, one right-hand side at a time."""
+    n = A.shape[0]
+    diag = _positive_diagonal(A)
+    precond = scipy.sparse.linalg.LinearOperator((n, n), matvec=lambda v: v / diag, dtype=float)
+
+    def cg_solve(B: np.ndarray) -> np.ndarray:
+        B2 = B.reshape(n, -1)
+        out = np.empty_like(B2, dtype=float)
+        for j in range(B2.shape[1]):
+            x, info = scipy.sparse.linalg.cg(A, B2[:, j], rtol=cg_rtol, maxiter=cg_maxiter, M=precond)
+            if info != 0:
+                # An inexact step is fine for LM (the gain ratio judges it); say so quietly.
+                logger.debug("CG did not reach rtol=%g in %s iterations", cg_rtol, info)
+            out[:, j] = x
+        return out.reshape(B.shape)
+
+    return cg_solve
+
+
+def _structured_solver(A: sp.csr_array, block_diagonal_max: int, dense_max_size: int
+                       ) -> tuple[SpdSolve, str] | None:
+    """A diagonal, block-diagonal or small dense solve when ``A``'s structure allows one, else ``None``."""
+    n = A.shape[0]
+    coo = A.tocoo()
+    offdiag = (coo.row != coo.col) & (coo.data != 0)
+    if not np.any(offdiag):
+        inv_diag = 1.0 / _positive_diagonal(A)
+        return (lambda B: B * inv_diag.reshape((n,) + (1,) * (B.ndim - 1))), "diagonal"
+    n_comp, labels = scipy.sparse.csgraph.connected_components(A, directed=False)
+    if np.bincount(labels).max() <= block_diagonal_max:
+        return _block_diagonal_solver(A, labels, n_comp), "block_diagonal"
+    if n <= dense_max_size:
+        return _dense_solver(A)
+    return None
+
+
+def _dense_rows(A: sp.csr_array, block_diagonal_max: int) -> np.ndarray | None:
+    """The few dense rows of an arrow matrix, or ``None`` when it has none worth peeling."""
+    n = A.shape[0]
+    row_nnz = np.diff(A.indptr)
+    # dense relative to the matrix, or to its typical row (per-frame exposures seen by
+    # thousands of otherwise uncoupled colours: SuperLU took minutes on that arrow)
+    typical = float(np.median(row_nnz)) if n else 0.0
+    dense_rows = np.flatnonzero(row_nnz > max(block_diagonal_max, min(_DENSE_ROW_FRACTION * n, 50.0 * typical)))
+    if 0 < dense_rows.size <= _MAX_DENSE_ROWS and dense_rows.size < n // 2:
+        return dense_rows
+    return None
 
 
 def _arrow_solver(
@@ -675,7 +702,7 @@ class _Linearisation:
     Jw: list[dict[int, Jacobian]] = field(default_factory=list)
 
 
-class _Problem:
+class _CompiledProblem:
     """The compiled view of one ``solve`` call: names, sizes, column offsets, term bookkeeping."""
 
     def __init__(
@@ -875,7 +902,7 @@ class _Problem:
 class _StepSolver:
     """Solves ``(H + lambda D) dx = -g`` at one linearisation point, fully or by Schur complement."""
 
-    def __init__(self, problem: _Problem, lin: _Linearisation) -> None:
+    def __init__(self, problem: _CompiledProblem, lin: _Linearisation) -> None:
         self.problem = problem
         self.lin = lin
         opt = problem.options
@@ -1041,10 +1068,52 @@ def solve(
     blocks = _as_blocks(values)
     if not optimize:
         raise ConfigError("optimize is empty: name at least one parameter block to optimise")
-    problem = _Problem(terms, blocks, optimize, options)
-    opt = options
-    x = {name: b.value for name, b in blocks.items()}
-    opt_blocks = [blocks[name] for name in problem.optimize]
+    problem = _CompiledProblem(terms, blocks, optimize, options)
+    lin = problem.evaluate({name: b.value for name, b in blocks.items()}, True, None, "the initial point")
+    state = _LMState(x={name: b.value for name, b in blocks.items()}, lin=lin, lam=options.initial_lambda,
+                     cost_history=[lin.cost])
+    logger.info(
+        "LM: %d term(s), %d residuals, %d parameters in %s, initial cost %.6e",
+        len(problem.terms), sum(r.size for r in lin.r), problem.n, list(problem.optimize), lin.cost,
+    )
+    status = _iterate(problem, [blocks[name] for name in problem.optimize], state, options)
+    return _solve_result(problem, blocks, state, status, options, t0)
+
+
+@dataclass
+class _LMState:
+    """The iterate of one LM run: point, its linearisation, damping, history."""
+
+    x: dict[str, np.ndarray]
+    lin: _Linearisation
+    lam: float
+    cost_history: list[float]
+    nu: float = 2.0
+    it: int = 0
+    records: list[IterationRecord] = field(default_factory=list)
+
+
+def _damping_after(state: _LMState, accepted: bool, ratio: float, opt: SolverOptions) -> None:
+    """Update lambda (and nu) after a step: Nielsen's rule or fixed factors."""
+    if accepted:
+        if opt.lambda_rule == "nielsen":
+            state.lam *= max(1.0 / 3.0, 1.0 - (2.0 * min(ratio, 1.0) - 1.0) ** 3)
+            state.nu = 2.0
+        else:
+            state.lam *= opt.lambda_down
+        state.lam = max(state.lam, opt.lambda_min)
+    else:
+        if opt.lambda_rule == "nielsen":
+            state.lam *= state.nu
+            state.nu *= 2.0
+        else:
+            state.lam *= opt.lambda_up
+        state.lam = min(state.lam, opt.lambda_max)
+
+
+def _iterate(problem: _CompiledProblem, opt_blocks: list[ParameterBlock], state: _LMState,
+             opt: SolverOptions) -> int:
+    """Run LM iterations on ``state`` until a stopping rule; returns the status (:data:`STATUS_MESSAGES`)."""
 
     def retract(xv: Mapping[str, np.ndarray], dx: np.ndarray) -> dict[str, np.ndarray]:
         out = dict(xv)
@@ -1055,85 +1124,65 @@ def solve(
     def x_norm(xv: Mapping[str, np.ndarray]) -> float:
         return float(np.sqrt(sum(b.manifold.norm(xv[b.name]) ** 2 for b in opt_blocks)))
 
-    lin = problem.evaluate(x, True, None, "the initial point")
-    initial_cost = lin.cost
-    cost_history = [lin.cost]
-    records: list[IterationRecord] = []
-    lam, nu = opt.initial_lambda, 2.0
-    status: int | None = None
     step_solver: _StepSolver | None = None
-    logger.info(
-        "LM: %d term(s), %d residuals, %d parameters in %s, initial cost %.6e",
-        len(problem.terms), sum(r.size for r in lin.r), problem.n, list(problem.optimize), initial_cost,
-    )
-    it = 0
     while True:
+        lin = state.lin
         g_norm = float(np.max(np.abs(lin.g))) if problem.n else 0.0
         if g_norm <= opt.gtol:
-            status = 1
-            break
-        if it >= opt.max_iterations:
-            status = 0
-            break
-        it += 1
+            return 1
+        if state.it >= opt.max_iterations:
+            return 0
+        state.it += 1
+        it = state.it
         if step_solver is None:
             step_solver = _StepSolver(problem, lin)
         try:
-            dx = step_solver.step(lam)
+            dx = step_solver.step(state.lam)
             ok = bool(np.all(np.isfinite(dx)))
         except np.linalg.LinAlgError as exc:
-            logger.debug("LM iteration %d: damped system singular at lambda=%g (%s)", it, lam, exc)
+            logger.debug("LM iteration %d: damped system singular at lambda=%g (%s)", it, state.lam, exc)
             ok = False
         if not ok:
-            records.append(IterationRecord(it, lin.cost, np.inf, np.nan, lam, -np.inf, False, g_norm))
-            lam, nu = min(lam * (nu if opt.lambda_rule == "nielsen" else opt.lambda_up), opt.lambda_max), nu * 2
+            state.records.append(IterationRecord(it, lin.cost, np.inf, np.nan, state.lam, -np.inf, False, g_norm))
+            state.lam = min(state.lam * (state.nu if opt.lambda_rule == "nielsen" else opt.lambda_up), opt.lambda_max)
+            state.nu *= 2
             continue
-        x_trial = retract(x, dx)
+        x_trial = retract(state.x, dx)
         trial = problem.evaluate(x_trial, False, lin.w, f"LM iteration {it} (trial point)")
         predicted = -float(lin.g @ dx + 0.5 * dx @ problem.hess_vec(lin, dx))
         actual = lin.cost - trial.cost
         ratio = actual / predicted if predicted > 0 else (np.inf if actual > 0 and predicted == 0 else -np.inf)
         step_norm = float(np.linalg.norm(dx))
         accepted = ratio > opt.min_step_quality and actual > 0
-        records.append(IterationRecord(it, lin.cost, trial.cost, step_norm, lam, ratio, accepted, g_norm))
+        state.records.append(IterationRecord(it, lin.cost, trial.cost, step_norm, state.lam, ratio, accepted, g_norm))
         logger.debug(
             "LM iteration %d: cost %.6e -> %.6e, |dx| %.3e, lambda %.3e, ratio %.3f, %s",
-            it, lin.cost, trial.cost, step_norm, lam, ratio, "accepted" if accepted else "rejected",
+            it, lin.cost, trial.cost, step_norm, state.lam, ratio, "accepted" if accepted else "rejected",
         )
         ftol_ok = actual < opt.ftol * lin.cost and ratio > 0.25
-        xtol_ok = step_norm < opt.xtol * (opt.xtol + x_norm(x))
+        xtol_ok = step_norm < opt.xtol * (opt.xtol + x_norm(state.x))
         if accepted:
-            x = x_trial
-            lin = problem.evaluate(x, True, None, f"LM iteration {it} (accepted point)")
+            state.x = x_trial
+            state.lin = problem.evaluate(state.x, True, None, f"LM iteration {it} (accepted point)")
             step_solver = None
-            cost_history.append(lin.cost)
-            if opt.lambda_rule == "nielsen":
-                lam *= max(1.0 / 3.0, 1.0 - (2.0 * min(ratio, 1.0) - 1.0) ** 3)
-                nu = 2.0
-            else:
-                lam *= opt.lambda_down
-            lam = max(lam, opt.lambda_min)
-        else:
-            if opt.lambda_rule == "nielsen":
-                lam *= nu
-                nu *= 2.0
-            else:
-                lam *= opt.lambda_up
-            lam = min(lam, opt.lambda_max)
+            state.cost_history.append(state.lin.cost)
+        _damping_after(state, accepted, ratio, opt)
         if ftol_ok and xtol_ok:
-            status = 4
-        elif ftol_ok:
-            status = 2
-        elif xtol_ok:
-            status = 3
-        if status is not None:
-            break
+            return 4
+        if ftol_ok:
+            return 2
+        if xtol_ok:
+            return 3
 
-    slices = problem.slices()
+
+def _solve_result(problem: _CompiledProblem, blocks: Mapping[str, ParameterBlock], state: _LMState, status: int,
+                  opt: SolverOptions, t0: float) -> SolveResult:
+    """Assemble the :class:`SolveResult` of a finished run (normal equations at the final point)."""
+    lin, x = state.lin, state.x
     info = NormalEquations(
         H=None if problem.matrix_free else problem.assemble(lin, range(len(problem.sizes))),
         g=lin.g.copy(),
-        block_slices=MappingProxyType(slices),
+        block_slices=MappingProxyType(problem.slices()),
         jacobian=problem.jacobian(lin) if opt.keep_jacobian else None,
         residuals=np.concatenate([np.sqrt(ir) * w * r for ir, w, r in zip(lin.irls, lin.w, lin.r)]) if lin.r else np.zeros(0),
     )
@@ -1144,9 +1193,10 @@ def solve(
         row += r.size
     final_blocks = {name: (replace(b, value=x[name]) if name in problem.index else b) for name, b in blocks.items()}
     wall = time.perf_counter() - t0
+    initial_cost = state.cost_history[0]
     logger.info(
         "LM: %s cost %.6e -> %.6e after %d iteration(s), %d evaluation(s), %.3f s",
-        STATUS_MESSAGES[status], initial_cost, lin.cost, it, problem.n_evaluations, wall,
+        STATUS_MESSAGES[status], initial_cost, lin.cost, state.it, problem.n_evaluations, wall,
     )
     concat = (lambda arrs: np.concatenate(arrs) if arrs else np.zeros(0))
     return SolveResult(
@@ -1158,11 +1208,11 @@ def solve(
         success=status > 0,
         cost=lin.cost,
         initial_cost=initial_cost,
-        cost_history=tuple(cost_history),
-        n_iterations=it,
+        cost_history=tuple(state.cost_history),
+        n_iterations=state.it,
         n_evaluations=problem.n_evaluations,
         n_jacobian_evaluations=problem.n_jacobian_evaluations,
-        iterations=tuple(records),
+        iterations=tuple(state.records),
         information=info,
         residuals=concat(lin.r),
         weights=concat(lin.w),

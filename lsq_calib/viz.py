@@ -123,7 +123,7 @@ def image_edges(image_rgb: np.ndarray, low: float = 40.0, high: float = 120.0, b
     the same edges the calibration's edge-alignment term uses."""
     import cv2
 
-    from .residuals.edge_alignment import canny_edges
+    from .features.edges import canny_edges
 
     gray = cv2.cvtColor(np.asarray(image_rgb, dtype=np.uint8), cv2.COLOR_RGB2GRAY)
     return canny_edges(gray, low, high, blur_sigma)

@@ -41,3 +41,16 @@ def tiny_scene(tmp_path_factory: pytest.TempPathFactory):
     sections = read_config_file(TINY_CONFIG)
     synthetic = apply_overrides(PRESETS["default"], sections["synthetic"], "synthetic")
     return load_synthetic(synthetic, cache_dir=tmp_path_factory.mktemp("tiny_cache")), sections
+
+
+#: The calibration settings of data/tiny_synthetic.yaml, in code (tests of calibrate() that do not
+#: test the config loader); tests/test_config_file.py checks that the file gives the same.
+def tiny_calibration_config():
+    from lsq_calib.config import CalibrationConfig, ImageConfig, MapConfig, ScheduleConfig
+
+    return CalibrationConfig(
+        schedule=ScheduleConfig(pyramid_scales=(1.0,), max_rounds=1, geometry_iterations=1, image_iterations=5,
+                                max_frames=3),
+        image=ImageConfig(min_views=2),
+        map=MapConfig(voxel_size_m=0.3),
+    )

@@ -7,21 +7,27 @@ from dataclasses import FrozenInstanceError, replace
 import numpy as np
 import pytest
 
+from conftest import tiny_calibration_config
+
 from lsq_calib import calibrate as C
-from lsq_calib.config_file import apply_overrides
 from lsq_calib.datasets.synthetic import load_synthetic
+from lsq_calib.features import edge_support, lidar_edge_points
+from lsq_calib.findings import FindingKind
 from lsq_calib.geometry import se3_inverse
 from lsq_calib.metrics import calibration_error, perturb_extrinsic
 from lsq_calib.proxy import build_proxy
+from lsq_calib.schedule import edges_only
+
+
+def with_schedule(config: C.CalibrationConfig, **fields) -> C.CalibrationConfig:
+    return replace(config, schedule=replace(config.schedule, **fields))
+
 
 @pytest.fixture(scope="module")
 def tiny(tiny_scene):
-    seq, sections = tiny_scene
-    base = C.CalibrationConfig()
-    config = apply_overrides(base, sections["calibration"], "calibration")
-    config = replace(config, proxy=apply_overrides(base.proxy, sections["proxy"], "proxy"), pyramid_scales=(1.0,))
+    seq, _ = tiny_scene
     T_init = perturb_extrinsic(seq.T_cam_lidar_gt, 1.0, 0.05, np.random.default_rng(3))
-    return seq, config, T_init
+    return seq, tiny_calibration_config(), T_init
 
 
 def test_result_contract(tiny) -> None:
@@ -37,26 +43,34 @@ def test_result_contract(tiny) -> None:
         np.testing.assert_allclose(res.std_translation_m, np.sqrt(np.diag(res.covariance)[:3]))
         np.testing.assert_allclose(res.std_rotation_deg, np.degrees(np.sqrt(np.diag(res.covariance)[3:])))
     else:
-        assert any("no covariance" in w for w in res.warnings)
+        assert any(f.kind == FindingKind.NO_COVARIANCE for f in res.findings)
     assert res.error == calibration_error(res.T_cam_lidar, seq.T_cam_lidar_gt)
     assert res.error_init.rotation_deg == pytest.approx(1.0) and res.error_init.translation_m == pytest.approx(0.05)
     assert [s.stage for s in res.stages] == ["geometry", "appearance+extrinsic"]
-    assert all(len(s.cost_history) == s.n_iterations + 1 or len(s.cost_history) >= 1 for s in res.stages)
+    # the start's cost, then one per accepted step: LM never accepts a worse one
+    for s in res.stages:
+        assert 1 <= len(s.cost_history) <= s.n_iterations + 1
+        assert s.cost_history[0] == s.initial_cost and s.cost_history[-1] == s.final_cost
+        assert np.all(np.diff(s.cost_history) < 0)
+    assert res.config is config  # what was asked for; the run's own decisions are apart
+    assert res.decisions["pyramid_scales"] == [1.0] and res.decisions["edge_term"] is True
+    assert res.decisions["contour_window_px"] in (3, 5)
+    assert res.warnings == tuple(f.message for f in res.findings)
     assert {"proxy", "optimisation", "covariance", "total"} <= set(res.timings_s)
     assert seen and any("appearance" in text for text in seen)
-    assert res.active_terms == ("sparse_depth", "dense_depth", "photometric", "edge_alignment")
+    assert res.active_terms == ("sparse_depth", "dense_depth", "photo_consistency", "edge_alignment")
     with pytest.raises(FrozenInstanceError):
         res.converged = True  # type: ignore[misc]
 
 
 def test_gradient_decoupling_keeps_the_geometry_out_of_the_image_terms(tiny) -> None:
     seq, config, T_init = tiny
-    proxy0 = build_proxy(seq, seq.T_world_lidar, T_init, config.proxy)
+    proxy0 = build_proxy(seq, seq.T_world_lidar, T_init, config.proxy_config())
     # no geometry iterations: with decoupling only the depth stage could move the means
-    on = C.calibrate(seq, replace(config, geometry_iterations=0), T_init)
+    on = C.calibrate(seq, with_schedule(config, geometry_iterations=0), T_init)
     np.testing.assert_array_equal(on.proxy.means, proxy0.means)
     assert calibration_error(on.T_cam_lidar, T_init).rotation_deg > 1e-3  # while the extrinsic did move
-    off = C.calibrate(seq, replace(config, gradient_decoupling=False, joint_iterations=3), T_init)
+    off = C.calibrate(seq, with_schedule(config, decoupled=False, joint_iterations=3), T_init)
     assert [s.stage for s in off.stages] == ["joint"]
     moved = np.linalg.norm(off.proxy.means - proxy0.means, axis=1)
     assert moved.max() > 1e-4  # photometric (and depth) residuals now bend the geometry
@@ -65,10 +79,10 @@ def test_gradient_decoupling_keeps_the_geometry_out_of_the_image_terms(tiny) -> 
 def test_dense_depth_and_soft_mask_switches_change_the_geometry_stage(tiny) -> None:
     seq, config, T_init = tiny
     # two geometry fits per run (warm-up, then sparse + dense): force the refit every round
-    two = replace(config, max_rounds=2, geometry_refit_deg=-1.0, tol_rotation_deg=0.0, tol_translation_m=0.0)
+    two = with_schedule(config, max_rounds=2, geometry_refit_deg=-1.0, tol_rotation_deg=0.0, tol_translation_m=0.0)
     full = C.calibrate(seq, two, T_init)
-    no_dense = C.calibrate(seq, replace(two, dense_depth=False), T_init)
-    no_mask = C.calibrate(seq, replace(two, soft_mask=False), T_init)
+    no_dense = C.calibrate(seq, replace(two, depth=replace(two.depth, dense=False)), T_init)
+    no_mask = C.calibrate(seq, replace(two, depth=replace(two.depth, soft_mask=False)), T_init)
     geo = [[s for s in r.stages if s.stage == "geometry"] for r in (full, no_dense, no_mask)]
     assert all(len(g) == 2 for g in geo)
     # the warm-up is identical (sparse depth only); the second fit sees the dense term or not
@@ -76,22 +90,26 @@ def test_dense_depth_and_soft_mask_switches_change_the_geometry_stage(tiny) -> N
     assert set(geo[0][0].term_costs) == set(geo[1][0].term_costs) == {"sparse_depth"}
     assert set(geo[0][1].term_costs) == set(geo[2][1].term_costs) == {"sparse_depth", "dense_depth"}
     assert set(geo[1][1].term_costs) == {"sparse_depth"}
-    assert no_dense.active_terms == ("sparse_depth", "photometric", "edge_alignment")
-    assert no_mask.active_terms == ("sparse_depth", "dense_depth (no soft mask)", "photometric", "edge_alignment")
+    assert no_dense.active_terms == ("sparse_depth", "photo_consistency", "edge_alignment")
+    assert no_mask.active_terms == ("sparse_depth", "dense_depth (no soft mask)", "photo_consistency", "edge_alignment")
 
 
-def test_reprojection_switch_adds_its_term(tiny) -> None:
+def test_rendered_photometric_term_runs_end_to_end(tiny) -> None:
+    """The experimental group: the paper's rendered photometric term in place of photo-consistency."""
     seq, config, T_init = tiny
-    res = C.calibrate(seq, replace(config, reprojection=True, reprojection_pixels=200), T_init)
-    assert "reprojection" in res.active_terms
-    plain = C.calibrate(seq, config, T_init)
-    assert res.stages[-1].initial_cost > plain.stages[-1].initial_cost  # the extra term adds cost
+    res = C.calibrate(seq, replace(config, experimental=replace(config.experimental, rendered_photometric=True)),
+                      T_init)
+    assert res.active_terms == ("sparse_depth", "dense_depth", "photometric (rendered)", "edge_alignment")
+    image_stage = [s for s in res.stages if s.stage == "appearance+extrinsic"][-1]
+    assert set(image_stage.term_costs) == {"photometric", "edge_alignment"}  # no exposure gauge, no consistency
+    assert image_stage.final_cost < image_stage.initial_cost
+    assert np.all(np.isfinite(res.T_cam_lidar))
 
 
 def test_edge_switch_adds_or_removes_its_term(tiny) -> None:
     seq, config, T_init = tiny
     with_edges = C.calibrate(seq, config, T_init)
-    without = C.calibrate(seq, replace(config, edge_alignment=False), T_init)
+    without = C.calibrate(seq, replace(config, image=replace(config.image, edges=False)), T_init)
     image_stage = [s for s in with_edges.stages if s.stage == "appearance+extrinsic"][-1]
     assert "edge_alignment" in image_stage.term_costs and image_stage.term_costs["edge_alignment"] > 0
     assert all("edge_alignment" not in s.term_costs for s in without.stages)
@@ -120,18 +138,21 @@ def test_edge_term_needs_edges_on_enough_structures(tiny) -> None:
     result says so; the count is that of :func:`edge_support`."""
     seq, config, T_init = tiny
     frames = [0, len(seq) - 1]
-    edges = {t: (C.lidar_edge_points(seq.scan(t)), None) for t in frames}
-    n_points, n_cells = C.edge_support(seq.camera, T_init, seq.T_world_lidar, edges, config.covariance_cell_m)
+    edges = {t: lidar_edge_points(seq.scan(t)) for t in frames}
+    n_points, n_cells = edge_support(seq.camera, T_init, seq.T_world_lidar, edges, config.covariance.cell_m)
     assert n_points > 0 and 1 <= n_cells <= n_points
     # cells as big as the scene: at most one per octant around the world origin
-    assert C.edge_support(seq.camera, T_init, seq.T_world_lidar, edges, 1e4)[1] <= min(8, n_cells)
+    assert edge_support(seq.camera, T_init, seq.T_world_lidar, edges, 1e4)[1] <= min(8, n_cells)
     # with a coarse edge-only level, which goes too (photo-consistency there would run free)
-    coarse = replace(config, edge_min_cells=10**6, pyramid_scales=(0.5, 1.0), edges_only_below_scale=0.75)
-    assert coarse.edges_only(0.5)
+    coarse = with_schedule(replace(config, image=replace(config.image, edge_min_cells=10**6)),
+                           pyramid_scales=(0.5, 1.0), edges_only_below_scale=0.75)
+    assert edges_only(coarse, 0.5)
     res = C.calibrate(seq, coarse, T_init)
-    assert "edge_alignment" not in res.active_terms and res.config.pyramid_scales == (1.0,)
+    assert "edge_alignment" not in res.active_terms and res.decisions["pyramid_scales"] == [1.0]
+    assert res.config is coarse and res.decisions["edge_term"] is False
     assert all("edge_alignment" not in s.term_costs and s.level == 1.0 for s in res.stages)
-    assert any(w.startswith("edge term off") for w in res.warnings)
+    off = [f for f in res.findings if f.kind == FindingKind.EDGE_TERM_OFF]
+    assert len(off) == 1 and off[0].data["min_cells"] == 10**6 and off[0].message.startswith("edge term off")
 
 
 def test_coarse_level_fits_the_extrinsic_to_edges_alone(tiny) -> None:
@@ -139,10 +160,10 @@ def test_coarse_level_fits_the_extrinsic_to_edges_alone(tiny) -> None:
     colours untouched, the edge cost lowered, the extrinsic moved; the finest level is never
     edge-only (photo-consistency and the covariance need it)."""
     seq, config, T_init = tiny
-    config = replace(config, pyramid_scales=(0.5, 1.0), max_rounds=1, edges_only_below_scale=0.75)
-    assert config.edges_only(0.5) and not config.edges_only(1.0)
-    assert not replace(config, edge_alignment=False).edges_only(0.5)
-    assert not replace(config, pyramid_scales=(0.5,)).edges_only(0.5)
+    config = with_schedule(config, pyramid_scales=(0.5, 1.0), max_rounds=1, edges_only_below_scale=0.75)
+    assert edges_only(config, 0.5) and not edges_only(config, 1.0)
+    assert not edges_only(replace(config, image=replace(config.image, edges=False)), 0.5)
+    assert not edges_only(with_schedule(config, pyramid_scales=(0.5,)), 0.5)
     res = C.calibrate(seq, config, T_init)
     first, second = res.stages[0], res.stages[1]
     assert first.stage == "edges" and first.level == 0.5 and set(first.term_costs) == {"edge_alignment"}

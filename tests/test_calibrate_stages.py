@@ -1,62 +1,107 @@
-"""Stages of the calibration schedule on the tiny synthetic scene."""
+"""Stages of the calibration schedule: the schedule as data, and one geometry stage on the tiny synthetic scene."""
 from __future__ import annotations
 
 from dataclasses import replace
 
 import numpy as np
 import pytest
+from conftest import tiny_calibration_config
 
 from lsq_calib import calibrate as C
-from lsq_calib.config_file import apply_overrides
+from lsq_calib import schedule as S
+from lsq_calib.config import CalibrationConfig, DepthConfig, ImageConfig, ScheduleConfig
+from lsq_calib.errors import ConfigError
 from lsq_calib.proxy import build_proxy
 from lsq_calib.residuals import EXTRINSIC, GEOMETRY_BLOCKS, proxy_values
-from lsq_calib.solver import ParameterBlock, SolverOptions, solve
+from lsq_calib.solver import ParameterBlock, solve
+
 
 @pytest.fixture(scope="module")
 def tiny(tiny_scene):
-    seq, sections = tiny_scene
-    config = C.CalibrationConfig(proxy=apply_overrides(C.CalibrationConfig().proxy, sections["proxy"], "proxy"))
-    proxy = build_proxy(seq, seq.T_world_lidar, seq.T_cam_lidar_gt, config.proxy)
-    frames = C._select_frames(len(seq), config.max_frames)
-    grays = {int(i): C._gray(seq.image(int(i))) for i in frames}
-    scans = {int(i): seq.scan(int(i)) for i in frames}
-    problem = C._Problem(seq, seq.T_world_lidar, frames, grays, scans, proxy.means, config, 1.0,
-                         np.random.default_rng(0))
+    seq, _ = tiny_scene
+    config = tiny_calibration_config()
+    proxy = build_proxy(seq, seq.T_world_lidar, seq.T_cam_lidar_gt, config.proxy_config())
+    data = C.load_frame_data(seq, seq.T_world_lidar, proxy, config)
+    level = C.LevelData(data, S.build_schedule(config)[0])
     blocks = {n: ParameterBlock(n, v) for n, v in proxy_values(proxy).items()}
     blocks[EXTRINSIC] = ParameterBlock.se3(EXTRINSIC, seq.T_cam_lidar_gt)
-    return seq, config, proxy, problem, blocks
+    return seq, config, proxy, level, blocks
 
 
 def test_geometry_stage_lowers_the_depth_cost(tiny) -> None:
-    seq, config, proxy, problem, blocks = tiny
-    terms = C._depth_terms(problem, proxy, seq.T_cam_lidar_gt, config, warmup=True)
-    options = SolverOptions(max_iterations=4, linear_solver="cgnr", cg_rtol=1e-4, cg_maxiter=100,
-                            min_diagonal=config.min_diagonal, initial_lambda=config.geometry_initial_lambda)
-    res = solve(terms, blocks, list(GEOMETRY_BLOCKS), options)
+    seq, config, proxy, level, blocks = tiny
+    terms = C.depth_terms(level, proxy, seq.T_cam_lidar_gt, config, with_dense=False, rng=np.random.default_rng(0))
+    geometry = S.round_stages(config, edge_term=True)[0]
+    assert geometry.name == "geometry" and geometry.blocks == GEOMETRY_BLOCKS
+    res = solve(terms, blocks, list(geometry.blocks), replace(geometry.options, max_iterations=4))
     assert sum(it.accepted for it in res.iterations) >= 2
     assert res.cost < 0.8 * res.initial_cost
     # the extrinsic is held fixed by construction (gradient decoupling)
     assert res.values[EXTRINSIC] is blocks[EXTRINSIC].value
 
 
-def test_needed_frames_and_frame_selection() -> None:
-    assert C._select_frames(20, 8).tolist() == [0, 3, 5, 8, 11, 14, 16, 19]
-    assert C.needed_image_frames(np.array([0, 5, 19]), (1,), 20, True) == [0, 1, 5, 6, 19]
-    assert C.needed_image_frames(np.array([0, 5]), (1,), 20, False) == [0, 5]
+def test_stage_rng_depends_only_on_the_place_in_the_schedule() -> None:
+    a = C.stage_rng(0, 1, 2, 1).uniform(size=4)
+    np.testing.assert_array_equal(a, C.stage_rng(0, 1, 2, 1).uniform(size=4))
+    for other in (C.stage_rng(1, 1, 2, 1), C.stage_rng(0, 2, 2, 1), C.stage_rng(0, 1, 1, 1), C.stage_rng(0, 1, 2, 0)):
+        assert not np.array_equal(a, other.uniform(size=4))
 
 
-def test_config_rejects_bad_values() -> None:
-    from lsq_calib.errors import ConfigError
+def test_frame_selection_spreads_frames_evenly() -> None:
+    assert C.select_frames(20, 8).tolist() == [0, 3, 5, 8, 11, 14, 16, 19]
+    assert C.select_frames(3, 8).tolist() == [0, 1, 2]
 
-    with pytest.raises(ConfigError):
-        C.CalibrationConfig(pyramid_scales=())
-    with pytest.raises(ConfigError):
-        C.CalibrationConfig(appearance_solver="magic")
-    with pytest.raises(ConfigError):
-        C.CalibrationConfig(photometric="magic")
-    assert replace(C.CalibrationConfig(), dense_depth=False).active_terms == (
-        "sparse_depth", "photometric", "edge_alignment")
-    assert replace(C.CalibrationConfig(), reprojection=True, edge_alignment=False).active_terms == (
-        "sparse_depth", "dense_depth", "photometric", "reprojection")
-    with pytest.raises(ConfigError):
-        C.CalibrationConfig(sigma_edge_px=0.0)
+
+def test_default_schedule_is_an_edges_only_level_then_two_full_levels() -> None:
+    levels = S.build_schedule(CalibrationConfig())
+    assert [lv.scale for lv in levels] == [0.25, 0.5, 1.0]
+    edges, half, full = levels
+    assert [s.name for s in edges.stages] == ["edges"] and edges.stages[0].rotation_only
+    assert edges.max_rounds == 1 and edges.tol_rotation_deg is None
+    assert [s.name for s in full.stages] == ["geometry", "appearance+extrinsic"]
+    geometry, image = full.stages
+    assert geometry.terms == ("sparse_depth", "dense_depth") and geometry.refit_deg == 0.05
+    assert image.terms == ("photometric", "exposure_gauge", "edge_alignment")
+    assert image.blocks == (EXTRINSIC, "colors", "exposure") and image.options.schur_block == EXTRINSIC
+    # tolerances scale with the level: coarser levels stop at proportionally larger moves
+    assert half.tol_rotation_deg == pytest.approx(2 * full.tol_rotation_deg)
+    assert S.max_stage_count(CalibrationConfig()) == 1 + 1 + 2 * 3 * 2
+
+
+def test_schedule_follows_the_switches() -> None:
+    no_edges = CalibrationConfig(image=ImageConfig(edges=False))
+    # switched off by the user: every level is a full one (the paper's ablation)
+    assert [len(lv.stages) for lv in S.build_schedule(no_edges)] == [2, 2, 2]
+    assert all("edge_alignment" not in s.terms for lv in S.build_schedule(no_edges) for s in lv.stages)
+    # switched off by the run (too few structures): the edges-only level goes too
+    assert [lv.scale for lv in S.build_schedule(CalibrationConfig(), edge_term=False)] == [0.5, 1.0]
+    joint = S.build_schedule(CalibrationConfig(schedule=ScheduleConfig(decoupled=False)))[-1].stages
+    assert [s.name for s in joint] == ["joint"] and joint[0].warmup == "first_round"
+    assert set(joint[0].blocks) == {EXTRINSIC, "colors", "exposure", *GEOMETRY_BLOCKS}
+    sparse_only = S.build_schedule(CalibrationConfig(depth=DepthConfig(dense=False)))[-1].stages[0]
+    assert sparse_only.terms == ("sparse_depth",)
+
+
+def test_config_rejects_bad_values_naming_the_field() -> None:
+    with pytest.raises(ConfigError, match="schedule.pyramid_scales"):
+        ScheduleConfig(pyramid_scales=())
+    with pytest.raises(ConfigError, match="schedule.max_rounds"):
+        ScheduleConfig(max_rounds=2.7)  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="image.sigma_edge_px"):
+        ImageConfig(sigma_edge_px=0.0)
+    with pytest.raises(ConfigError, match="depth.sigma_inv_depth"):
+        DepthConfig(sigma_inv_depth=float("nan"))
+    assert CalibrationConfig(depth=DepthConfig(dense=False)).active_terms == (
+        "sparse_depth", "photo_consistency", "edge_alignment")
+
+
+def test_configuration_is_small_and_documented() -> None:
+    """Issue 15: at most about 30 user-facing fields, each named in its group's docstring."""
+    from lsq_calib import config as cfg
+
+    names = cfg.user_fields()
+    assert len(names) <= 34, names
+    for dotted in names:
+        group, _, name = dotted.rpartition(".")
+        owner = getattr(CalibrationConfig(), group) if group else CalibrationConfig()
+        assert name in (type(owner).__doc__ or ""), dotted

@@ -7,15 +7,9 @@ import pytest
 
 from lsq_calib.errors import ConfigError
 from lsq_calib.geometry import se3_exp, se3_from_rt, se3_inverse, transform_points
-from lsq_calib.residuals import (
-    EXTRINSIC,
-    ExposureGaugeResidual,
-    Observations,
-    PhotoConsistencyResidual,
-    proxy_values,
-    select_observations,
-)
-from lsq_calib.residuals.photo_consistency import fitted_colors
+from lsq_calib.features import Observations, select_observations
+from lsq_calib.observability import photo_consistency_information
+from lsq_calib.residuals import EXTRINSIC, ExposureGaugeResidual, PhotoConsistencyResidual, fitted_colors, proxy_values
 from lsq_calib.sampling import sample_image
 
 from test_residuals import CAM, SMOOTH, T_CAM_LIDAR, T_WORLD_LIDAR, T_cam_world, plane_scene, random_scene
@@ -85,10 +79,10 @@ def test_jacobians_match_finite_differences(rng, name):
     values = proxy_values(proxy)
     values[EXTRINSIC] = T_CAM_LIDAR
     r, jac = block.evaluate(values, True, frozenset([name]))
-    assert block.mask.mean() > 0.5  # most Gaussians project into every frame
+    rows = block.in_front(values)
+    assert rows.mean() > 0.5  # most Gaussians project into every frame
     J = jac[name].toarray() if hasattr(jac[name], "toarray") else jac[name]
     J_fd = fd_jacobian(block, values, name, 1e-6)
-    rows = block.mask
     np.testing.assert_allclose(J[rows], J_fd[rows], rtol=1e-6, atol=1e-7)
     assert np.all(J[~rows] == 0) and np.all(r[~rows] == 0)
 
@@ -102,10 +96,10 @@ def test_residual_is_zero_when_colours_are_the_image_at_the_centres(rng):
     values["colors"] = fitted_colors(block, values)
     r, _ = block.evaluate(values, False, frozenset())
     # one view per Gaussian: the least-squares colour explains it exactly, exposure included
-    np.testing.assert_allclose(r[block.mask], 0.0, atol=1e-12)
+    inside = block.in_front(values)
+    np.testing.assert_allclose(r[inside], 0.0, atol=1e-12)
     p = (T_cam_world(0) @ np.c_[proxy.means, np.ones(30)].T).T[:, :3]
     uv, _ = CAM.project(p)
-    inside = block.mask
     c = values["colors"].reshape(-1)[inside]
     np.testing.assert_allclose(c, sample_image(IMAGES[0], uv[inside]), atol=1e-12)  # frame 0 has gain 1, bias 0
 
@@ -141,26 +135,6 @@ def test_selection_drops_occluded_and_contour_views():
     assert len(none) == 0
 
 
-def test_selection_keeps_views_of_similar_depth_only():
-    """A Gaussian's views farther than ``max_depth_ratio`` times its nearest view are dropped
-    (their image footprint is too much larger); 0 keeps them."""
-    proxy = plane_scene(4.0, T_cam_world(0), spacing=0.4)
-    back = {d: se3_from_rt(np.eye(3), np.array([0.0, 0.0, d])) @ T_cam_world(0) for d in (0.0, 1.0, 4.0)}
-    T = {0: back[0.0], 1: back[1.0], 2: back[4.0]}  # the plane at 4, 5 and 8 m
-    kwargs = dict(min_views=1, min_gradient=0.0, render_config=SMOOTH, edge_window_px=0)
-    every = select_observations(proxy, CAM, T, IMAGES, 10_000, np.random.default_rng(0), **kwargs)
-    near = select_observations(proxy, CAM, T, IMAGES, 10_000, np.random.default_rng(0), max_depth_ratio=1.5,
-                               **kwargs)
-    seen_from_4m = set(every.gaussian[every.frame == 0].tolist())
-    assert len(seen_from_4m) > 20 and np.any(every.frame == 2)
-    assert seen_from_4m & set(every.gaussian[every.frame == 2].tolist())
-    far_views = near.gaussian[near.frame == 2]
-    assert not seen_from_4m & set(far_views.tolist())  # 8 m is more than 1.5x their 4 m view
-    assert set(near.gaussian[near.frame == 1].tolist()) == set(every.gaussian[every.frame == 1].tolist())
-    with pytest.raises(ConfigError):
-        select_observations(proxy, CAM, T, IMAGES, 10, np.random.default_rng(0), max_depth_ratio=0.5, **kwargs)
-
-
 def test_cost_is_lowest_at_the_true_extrinsic():
     # a textured world plane (z = 5 m of camera 0) imaged by the three cameras, Gaussians on it
     proxy = plane_scene(5.0, T_cam_world(0), spacing=0.25)
@@ -192,7 +166,8 @@ def test_cost_is_lowest_at_the_true_extrinsic():
             values["exposure"] = np.tile([1.0, 0.0], 3)  # the images have no exposure change
             values["colors"] = fitted_colors(block, values)
             r, _ = block.evaluate(values, False, frozenset())
-            costs.append(float(np.sum(r[block.mask] ** 2)) / block.mask.sum())
+            inside = block.in_front(values)
+            costs.append(float(np.sum(r[inside] ** 2)) / inside.sum())
         ratios.append(min(costs[0], costs[2]) / costs[1])
     # every rotation changes what the cameras see
     assert min(ratios[3:]) > 2, ratios
@@ -293,7 +268,7 @@ def test_extrinsic_information_eliminates_colours_and_the_texture_slide():
     for g, R in enumerate(so3_exp(proxy.rotations)):
         B[3 * g:3 * g + 3, 2 * g:2 * g + 2] = R[:, :2]
 
-    views = np.bincount(block.obs.gaussian, weights=block.mask.astype(float))
+    views = np.bincount(block.obs.gaussian, weights=block.in_front(values).astype(float))
     w_kept = np.where(views[block.obs.gaussian] >= 4, w, 0.0)  # nuisance blocks of full rank
 
     def schur(N):
@@ -301,13 +276,13 @@ def test_extrinsic_information_eliminates_colours_and_the_texture_slide():
         N = N[:, np.any(W * N != 0, axis=0)]  # the kept Gaussians' nuisances
         return J_xi.T @ (W * J_xi) - J_xi.T @ (W * N) @ np.linalg.solve(N.T @ (W * N), N.T @ (W * J_xi))
 
-    H_image, H_geometric = block.extrinsic_information(values, w, min_views=4)
+    H_image, H_geometric = photo_consistency_information(block, values, w, min_views=4)
     assert 0 < np.count_nonzero(w_kept) < len(w)
     np.testing.assert_allclose(H_image, schur(J_c), rtol=1e-8, atol=1e-8 * np.abs(H_image).max())
     np.testing.assert_allclose(H_geometric, schur(np.hstack([J_c, J_mu @ B])), rtol=1e-7, atol=1e-8 * np.abs(H_image).max())
     assert np.linalg.eigvalsh(H_image - H_geometric).min() > -1e-9 * np.abs(H_image).max()
     with pytest.raises(ConfigError):
-        block.extrinsic_information(values, w[:-1])
+        photo_consistency_information(block, values, w[:-1])
 
 
 def test_translation_parallel_to_a_plane_is_flagged_on_a_drive_without_rotation():
@@ -318,7 +293,7 @@ def test_translation_parallel_to_a_plane_is_flagged_on_a_drive_without_rotation(
 
     block, values, _ = _sliding_plane_setup()
     w = np.ones(block.n_residuals)
-    H_image, H_geometric = block.extrinsic_information(values, w, min_views=4)
+    H_image, H_geometric = photo_consistency_information(block, values, w, min_views=4)
     # the colours alone leave information in the plane (rho_x, rho_y); the slide removes all of it
     assert np.linalg.eigvalsh(H_image[:2, :2]).min() > 1e-2 * H_image[2, 2]
     assert np.abs(np.linalg.eigvalsh(H_geometric[:2, :2])).max() < 1e-6 * np.linalg.eigvalsh(H_image[:2, :2]).min()

@@ -19,7 +19,6 @@ from lsq_calib.residuals import (
     DenseDepthResidual,
     FrameSamples,
     PhotometricResidual,
-    ReprojectionResidual,
     SparseDepthResidual,
     proxy_from_values,
     proxy_values,
@@ -116,16 +115,6 @@ def make_block(kind: str, rng: np.random.Generator):
         samples = [FrameSamples(t, covered_pixels(rng, proxy, T_cam_world(t), 20, min_alpha=0.0),
                                 rng.uniform(0, 1, (20, C))) for t in (1, 2)]
         block = PhotometricResidual(proxy, CAM, T_WORLD_LIDAR, samples, SMOOTH)
-    else:  # reprojection, gradient "bilinear" (exact) on a random image, or "central" on a smooth one
-        gradient = kind.split("_")[1]
-        images = {t: (rng.uniform(0, 1, (CAM.height, CAM.width, 2)) if gradient == "bilinear"
-                      else np.dstack([smooth_image(CAM.shape, t), smooth_image(CAM.shape, 2 * t + 1)]))
-                  for t in (0, 1, 2)}
-        pairs = []
-        for t, s in ((1, 2), (1, 0)):
-            px = covered_pixels(rng, proxy, T_cam_world(t), 25)
-            pairs.append((FrameSamples(t, px, sample_image(images[t], px)), s))
-        block = ReprojectionResidual(proxy, CAM, T_WORLD_LIDAR, pairs, images, SMOOTH, gradient=gradient)
     return block, values
 
 
@@ -152,7 +141,7 @@ def dense(J) -> np.ndarray:
     return J.toarray() if sp.issparse(J) else np.asarray(J)
 
 
-KINDS = ["sparse", "dense", "photometric", "photometric3", "reprojection_bilinear", "reprojection_central"]
+KINDS = ["sparse", "dense", "photometric", "photometric3"]
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -167,15 +156,6 @@ def test_jacobians_match_finite_differences(rng, kind):
     assert J_ext.shape == (m, 6)
     J_fd = fd_extrinsic(block, values)
     assert np.abs(J_fd).max() > 1e-3  # the residual really depends on the extrinsic
-    if kind == "reprojection_central":
-        # the smoothed (central-difference) image gradient is close to, not equal to, the slope of
-        # the bilinear interpolant that finite differences see: compare in norm
-        assert np.linalg.norm(J_ext - J_fd) < 0.05 * np.linalg.norm(J_fd)
-        for name in sorted(names - {EXTRINSIC}):
-            direction = rng.normal(size=values[name].size)
-            fd = fd_direction(block, values, name, direction)
-            assert np.linalg.norm(dense(J[name]) @ direction - fd) < 0.05 * np.linalg.norm(fd), name
-        return
     rtol, atol = 1e-5, 1e-7
     np.testing.assert_allclose(J_ext, J_fd, rtol=rtol, atol=atol * np.abs(J_fd).max())
     for name in sorted(names - {EXTRINSIC}):
@@ -209,7 +189,7 @@ def test_depth_jacobian_has_no_translation_columns(rng, kind):
     np.testing.assert_array_equal(block.evaluate(moved, False, set())[0], block.evaluate(values, False, set())[0])
 
 
-@pytest.mark.parametrize("kind", ["sparse", "photometric3", "reprojection_bilinear"])
+@pytest.mark.parametrize("kind", ["sparse", "photometric3"])
 def test_active_restricts_the_returned_jacobians(rng, kind):
     block, values = make_block(kind, rng)
     r_all, _ = block.evaluate(values, False, set(block.parameter_names))
@@ -230,7 +210,6 @@ def test_parameter_names():
     assert SparseDepthResidual.parameter_names == (EXTRINSIC,) + GEOMETRY_BLOCKS
     assert DenseDepthResidual.parameter_names == (EXTRINSIC,) + GEOMETRY_BLOCKS
     assert PhotometricResidual.parameter_names == (EXTRINSIC,) + PROXY_BLOCKS
-    assert ReprojectionResidual.parameter_names == (EXTRINSIC,) + GEOMETRY_BLOCKS
 
 
 # --------------------------------------------------------------------------- synthetic truth
@@ -274,47 +253,6 @@ def test_sparse_depth_of_a_wall_matches_lidar_through_the_virtual_camera(rng):
     assert np.abs(true_cam.inv_depth - inv_depth).max() > 10 * np.abs(r).max()
     assert np.abs(block.evaluate(values_of(proxy, se3_exp(np.array([0, 0, 0, 0.02, 0, 0])) @ T_CAM_LIDAR),
                                  False, set())[0]).max() > 1e-3
-
-
-def test_reprojection_is_zero_for_the_plane_warp(rng):
-    # means on the plane z = z0 of camera 0: rendered depth / alpha = z0 exactly
-    z0 = 4.0
-    proxy = plane_scene(z0, T_cam_world(0))
-    image_2 = rng.uniform(0, 1, (CAM.height, CAM.width)).astype(np.float32)
-    px = np.column_stack([rng.uniform(2, 37, 60), rng.uniform(2, 27, 60)])
-    # independent warp: ray-plane point in camera 0, through the world into camera 2
-    p_cam0 = z0 * np.column_stack([(px[:, 0] - CAM.cx) / CAM.fx, (px[:, 1] - CAM.cy) / CAM.fy, np.ones(len(px))])
-    p_cam2 = transform_points(T_cam_world(2) @ se3_inverse(T_cam_world(0)), p_cam0)
-    uv2 = CAM.project(p_cam2)[0]
-    inside = CAM.in_image(uv2, margin=0.5)
-    assert inside.sum() > 20 and (~inside).sum() > 0  # some samples leave the image
-    target = sample_image(image_2, uv2)
-    block = ReprojectionResidual(proxy, CAM, T_WORLD_LIDAR, [(FrameSamples(0, px, target), 2)], {2: image_2},
-                                 RenderConfig(), gradient="bilinear")
-    r, J = block.evaluate(values_of(proxy), True, {EXTRINSIC, "means"})
-    assert block.mask.shape == r.shape
-    assert np.all(block.mask[inside])  # the warp lands in the image -> valid
-    np.testing.assert_allclose(r[inside], 0.0, atol=1e-9)
-    # invalid rows: zero residual and zero Jacobian rows
-    assert np.all(r[~block.mask] == 0.0)
-    assert np.all(J[EXTRINSIC][~block.mask] == 0.0)
-    assert dense(J["means"])[~block.mask].any() == False  # noqa: E712
-    # a rotated extrinsic misaligns the warp
-    off = values_of(proxy, se3_exp(np.array([0, 0, 0, 0.0, 0.02, 0.0])) @ T_CAM_LIDAR)
-    assert np.abs(block.evaluate(off, False, set())[0]).max() > 0.05
-
-
-def test_reprojection_masks_transparent_pixels(rng):
-    proxy = random_scene(rng, G=10)
-    images = {0: smooth_image(CAM.shape, 0.0)}
-    px = np.array([[0.3, 0.2], [39.0, 29.0], [20.0, 14.0]])
-    alpha = render(proxy, CAM, T_cam_world(1), px, config=SMOOTH).alpha
-    block = ReprojectionResidual(proxy, CAM, T_WORLD_LIDAR, [(FrameSamples(1, px, np.full(3, 0.5)), 0)], images,
-                                 SMOOTH, alpha_threshold=0.5)
-    r, J = block.evaluate(values_of(proxy), True, {EXTRINSIC})
-    low = alpha < 0.5
-    assert low.any()
-    assert np.all(~block.mask[low]) and np.all(r[low] == 0) and np.all(J[EXTRINSIC][low] == 0)
 
 
 # --------------------------------------------------------------------------- dense-depth weights
@@ -410,10 +348,6 @@ def test_bad_inputs_are_config_errors(rng):
         SparseDepthResidual(proxy, CAM, T_WORLD_LIDAR, [FrameSamples(0, px, np.zeros(3))])  # no inverse depth
     with pytest.raises(ConfigError):
         SparseDepthResidual(proxy, CAM, T_WORLD_LIDAR, [])
-    with pytest.raises(ConfigError):
-        ReprojectionResidual(proxy, CAM, T_WORLD_LIDAR, [(FrameSamples(0, px, np.ones(3)), 1)], {0: np.zeros((30, 40))})
-    with pytest.raises(ConfigError):
-        ReprojectionResidual(proxy, CAM, T_WORLD_LIDAR, [(FrameSamples(0, px, np.ones(3)), 1)], {1: np.zeros((20, 40))})
     with pytest.raises(ConfigError):
         DenseDepthResidual(proxy, CAM, T_WORLD_LIDAR, [FrameSamples(0, px, np.ones(3))], beta=-1.0, tau=0.05)
     with pytest.raises(ConfigError):

@@ -15,9 +15,9 @@ from .base import (
     virtual_pose,
 )
 from .dense_depth import DenseDepthResidual
-from .photo_consistency import ExposureGaugeResidual, Observations, PhotoConsistencyResidual, select_observations
+from .edge_alignment import EdgeAlignmentResidual, EdgeFrame
+from .photo_consistency import ExposureGaugeResidual, PhotoConsistencyResidual, fitted_colors
 from .photometric import PhotometricResidual
-from .reprojection import ReprojectionResidual
 from .sparse_depth import SparseDepthResidual
 
 __all__ = [
@@ -30,16 +30,16 @@ __all__ = [
     "VSM_TAU",
     "DenseDepthResidual",
     "ExposureGaugeResidual",
-    "Observations",
+    "EdgeAlignmentResidual",
+    "EdgeFrame",
     "PhotoConsistencyResidual",
     "FrameSamples",
     "PhotometricResidual",
-    "ReprojectionResidual",
     "SparseDepthResidual",
     "TangentColumns",
     "proxy_from_values",
     "proxy_values",
-    "select_observations",
+    "fitted_colors",
     "split_param_jacobian",
     "virtual_pose",
 ]

@@ -22,8 +22,9 @@ the number of observations per colour is chosen (``min_views``).
 Visibility comes from the proxy itself: an observation is kept when the Gaussian's camera depth
 agrees with the depth rendered at its pixel (relative margin ``depth_margin``, the soft mask's
 ``tau``). The observation set is fixed while a solve runs (the residual count never changes);
-observations whose projection leaves the image during the solve get ``r = 0`` and zero
-Jacobian rows (:attr:`PhotoConsistencyResidual.mask`).
+observations whose projection falls behind the camera during the solve get ``r = 0`` and
+zero Jacobian rows (:meth:`PhotoConsistencyResidual.in_front`). The observations themselves are
+chosen by :func:`lsq_calib.features.select_observations`.
 
 Jacobians (left perturbation ``xi = [rho, phi]`` of ``T_cam_lidar``; ``grad I`` from central
 differences, bilinearly interpolated)::
@@ -35,154 +36,21 @@ differences, bilinearly interpolated)::
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from collections.abc import Set as AbstractSet
-from dataclasses import dataclass
 
-import cv2
 import numpy as np
 import scipy.sparse as sp
 
 from ..camera import Camera
 from ..errors import ConfigError
-from ..geometry import se3_inverse, so3_exp
+from ..features.observations import Observations
+from ..geometry import se3_inverse
 from ..proxy import GaussianProxy
-from ..render import RenderConfig, render
-from ..sampling import image_gradients, sample_image, sample_image_with_gradient
-from .base import ALPHA_THRESHOLD, EXTRINSIC, proxy_from_values, world_cell_groups
+from ..sampling import image_gradients, sample_image_with_gradient
+from .base import EXTRINSIC, proxy_from_values, world_cell_groups
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class Observations:
-    """Which Gaussian is seen in which frame: parallel arrays of length K.
-
-    Attributes
-    ----------
-    frame : (K,) frame index (into ``T_world_lidar`` and the exposures).
-    gaussian : (K,) Gaussian index.
-    pixel : (K, 2) pixel of the Gaussian's centre when selected (for image-tile groups).
-    """
-
-    frame: np.ndarray
-    gaussian: np.ndarray
-    pixel: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.frame)
-
-    @property
-    def n_gaussians(self) -> int:
-        """Number of distinct Gaussians observed."""
-        return len(np.unique(self.gaussian))
-
-
-def select_observations(
-    proxy: GaussianProxy,
-    camera: Camera,
-    T_cam_world: Mapping[int, np.ndarray],
-    images: Mapping[int, np.ndarray],
-    max_gaussians: int,
-    rng: np.random.Generator,
-    min_views: int = 3,
-    min_gradient: float = 0.02,
-    depth_margin: float = 0.05,
-    border_px: float = 3.0,
-    min_depth: float = 1.0,
-    render_config: RenderConfig = RenderConfig(),
-    priority: np.ndarray | None = None,
-    edge_window_px: int = 5,
-    max_depth_ratio: float = 0.0,
-) -> Observations:
-    """Gaussians seen unoccluded in at least ``min_views`` frames, drawn with weight ``|grad I|``.
-
-    Parameters
-    ----------
-    proxy : the current proxy (its rendered depth decides visibility).
-    camera : camera of the level images.
-    T_cam_world : frame -> (4, 4) camera pose under the current extrinsic.
-    images : frame -> (H, W) level image in [0, 1] (same frames as ``T_cam_world``).
-    max_gaussians : most Gaussians kept.
-    rng : random generator of the weighted draw.
-    min_views : frames a Gaussian must be seen in.
-    min_gradient : largest image gradient over its views a Gaussian needs, intensity per pixel
-        (flat regions carry no alignment signal).
-    depth_margin : relative depth agreement with the rendered depth that counts as visible.
-    border_px : projections closer than this to the image border are not used, pixels.
-    min_depth : Gaussians closer than this to the camera are not used, m.
-    edge_window_px : a view is used only when the rendered depth over this window around the
-        projection stays within ``depth_margin`` (no depth discontinuity, no sky): at an occluding
-        contour the image mixes foreground and background differently in each frame, which
-        biases the extrinsic (0 disables the test).
-    max_depth_ratio : a view is used only when the Gaussian's depth in it is at most this times
-        its depth in its nearest view (0 disables the test). The image integrates the scene over
-        a pixel footprint that grows with depth (and with depth squared along a ground plane
-        seen at a grazing angle), so at a texture edge a far view reads a blurred value where a
-        near one reads the sharp one: the views disagree at the truth, and a forward-moving rig
-        turns that into a bias along its optical axis.
-    priority : (G,) uniform numbers in (0, 1], one per Gaussian, of the weighted draw (keys
-        ``log(priority) / gradient``); pass the same array every round so that the selection
-        changes only where visibility or gradients do. Drawn from ``rng`` when ``None``.
-
-    Returns
-    -------
-    Observations, sorted by Gaussian then frame.
-    """
-    if max_depth_ratio != 0 and not max_depth_ratio >= 1:
-        raise ConfigError(f"max_depth_ratio must be 0 (off) or >= 1, got {max_depth_ratio}")
-    n = len(proxy.means)
-    frames = sorted(T_cam_world)
-    visible = np.zeros((len(frames), n), dtype=bool)
-    pixels = np.zeros((len(frames), n, 2))
-    grad_max = np.zeros(n)
-    # per-view depth and gradient, kept only for the depth-ratio test
-    depths = np.full((len(frames), n), np.inf) if max_depth_ratio > 0 else None
-    grads = np.zeros((len(frames), n)) if max_depth_ratio > 0 else None
-    for k, t in enumerate(frames):
-        T = np.asarray(T_cam_world[t], dtype=float)
-        out = render(proxy, camera, T, None, None, False, render_config)
-        alpha = out.alpha.reshape(camera.height, camera.width)
-        depth = np.where(alpha > ALPHA_THRESHOLD, out.depth.reshape(alpha.shape) / np.maximum(alpha, 1e-12), 0.0)
-        p = proxy.means @ T[:3, :3].T + T[:3, 3]
-        front = p[:, 2] > min_depth
-        uv = np.zeros((n, 2))
-        uv[front], _ = camera.project(p[front])
-        ok = front & camera.in_image(uv, margin=border_px)
-        idx = np.flatnonzero(ok)
-        d = sample_image(depth, uv[idx])
-        seen = (d > 0) & (np.abs(d - p[idx, 2]) <= depth_margin * p[idx, 2])
-        if edge_window_px > 1:
-            kernel = np.ones((edge_window_px, edge_window_px), np.uint8)
-            far = np.where(depth > 0, depth, np.inf).astype(np.float32)
-            d_max = cv2.dilate(np.where(depth > 0, depth, 1e6).astype(np.float32), kernel)
-            d_min = cv2.erode(far, kernel)
-            ui = np.clip(np.rint(uv[idx, 0]).astype(np.int64), 0, camera.width - 1)
-            vi = np.clip(np.rint(uv[idx, 1]).astype(np.int64), 0, camera.height - 1)
-            seen &= (d_max[vi, ui] - d_min[vi, ui]) <= depth_margin * p[idx, 2]
-        idx = idx[seen]
-        visible[k, idx] = True
-        pixels[k, idx] = uv[idx]
-        g_u, g_v = image_gradients(np.asarray(images[t], dtype=float))
-        g = np.hypot(sample_image(g_u, uv[idx]), sample_image(g_v, uv[idx]))
-        grad_max[idx] = np.maximum(grad_max[idx], g)
-        if depths is not None:
-            depths[k, idx] = p[idx, 2]
-            grads[k, idx] = g
-    if depths is not None:
-        visible &= depths <= max_depth_ratio * depths.min(axis=0)[None, :]
-        grad_max = np.where(visible, grads, 0.0).max(axis=0)  # over the views kept
-    views = visible.sum(axis=0)
-    eligible = np.flatnonzero((views >= min_views) & (grad_max >= min_gradient))
-    if len(eligible) > max_gaussians:
-        u = rng.uniform(size=len(eligible)) if priority is None else np.asarray(priority)[eligible]
-        keys = np.log(np.maximum(u, 1e-300)) / grad_max[eligible]
-        eligible = np.sort(eligible[np.argpartition(-keys, max_gaussians - 1)[:max_gaussians]])
-    k_idx, g_idx = np.nonzero(visible[:, eligible])
-    order = np.lexsort((k_idx, g_idx))
-    k_idx, g_idx = k_idx[order], eligible[g_idx[order]]
-    frame_ids = np.asarray(frames, dtype=np.int64)[k_idx]
-    return Observations(frame_ids, g_idx.astype(np.int64), pixels[k_idx, g_idx])
 
 
 class PhotoConsistencyResidual:
@@ -198,10 +66,6 @@ class PhotoConsistencyResidual:
     group_cell_m : edge of the world cells that group correlated observations (:meth:`sample_groups`), m.
 
     ``parameter_names = ("T_cam_lidar", "means", "colors", "exposure")``.
-
-    Attributes
-    ----------
-    mask : (K,) bool, observations inside the image at the last :meth:`evaluate` (``None`` before).
     """
 
     parameter_names = (EXTRINSIC, "means", "colors", "exposure")
@@ -241,7 +105,6 @@ class PhotoConsistencyResidual:
             self.images[int(t)] = img
             self._grads[int(t)] = image_gradients(img)
         self._rows_of_frame = {int(t): np.flatnonzero(observations.frame == t) for t in frames}
-        self.mask: np.ndarray | None = None
 
     @property
     def n_residuals(self) -> int:
@@ -285,7 +148,6 @@ class PhotoConsistencyResidual:
                 p_all[rows] = p
                 if R_all is not None:
                     R_all[rows] = T_cw[:3, :3]
-        self.mask = valid
         if not want:
             return r, {}
         jac: dict[str, object] = {}
@@ -308,65 +170,18 @@ class PhotoConsistencyResidual:
             jac["exposure"] = sp.csr_matrix((data, (np.repeat(rows, 2), cols)), shape=(K, proxy.exposure.size))
         return r, jac
 
-    def extrinsic_information(self, values: Mapping[str, np.ndarray], row_weights: np.ndarray,
-                              min_views: int = 1) -> tuple[np.ndarray, np.ndarray]:
-        """(6, 6) information of this block on ``T_cam_lidar``, per-Gaussian nuisances eliminated:
-        ``(H_image, H_geometric)``.
-
-        ``H_image``: each Gaussian's colour eliminated (a Schur complement per Gaussian, exposures
-        held fixed). ``H_geometric``: its centre may also slide within its disc plane (the two
-        largest axes), the texture sliding along the surface. Under an extrinsic change whose
-        effect on every view of a surface point is one common slide along that surface (camera
-        translation parallel to a plane, on a drive without rotation), a consistent texture
-        explains every view again, so what ``H_geometric`` keeps is the part the scene geometry
-        and motion provide; the rest comes from how the views' images disagree (for instance in
-        sharpness). The slide takes two more degrees of freedom: a Gaussian seen in three views
-        has none left in ``H_geometric``.
-
-        Parameters
-        ----------
-        values : block values at the linearisation point.
-        row_weights : (K,) weight of each residual's square in the information (``w^2 psi'``).
-        min_views : only Gaussians with at least this many observations inside the image count,
-            in both matrices (4 compares them over Gaussians that keep a degree of freedom).
-        """
-        r, jac = self.evaluate(values, True, {EXTRINSIC, "means", "colors"})
-        K = len(r)
-        w = np.asarray(row_weights, dtype=float).ravel()
-        if w.size != K:
-            raise ConfigError(f"row_weights has {w.size} entries, expected {K}")
-        views = np.bincount(self.obs.gaussian, weights=self.mask.astype(float))
-        w = np.where(views[self.obs.gaussian] >= min_views, w, 0.0)
-        J_xi = np.asarray(jac[EXTRINSIC])
-        d_colour = np.asarray(jac["colors"].sum(axis=1)).ravel()  # one entry per row: -a_t
+    def in_front(self, values: Mapping[str, np.ndarray]) -> np.ndarray:
+        """(K,) bool: the observations that :meth:`evaluate` reads (in front of the camera, finite pixel)."""
         proxy = proxy_from_values(self.template, values)
-        g = self.obs.gaussian
-        R_world_gaussian = so3_exp(proxy.rotations[g])
-        in_plane = np.argsort(-proxy.log_scales[g], axis=1)[:, :2]
-        B = np.take_along_axis(R_world_gaussian, in_plane[:, None, :], axis=2)  # (K, 3, 2)
-        J_mu = jac["means"].tocsr()
-        d_mu = np.zeros((K, 3))
-        d_mu[np.repeat(np.arange(K), np.diff(J_mu.indptr)), J_mu.indices % 3] = J_mu.data
-        nuisance = np.column_stack([d_colour, np.einsum("kj,kjl->kl", d_mu, B)])  # colour, slide (2)
-        _, gaussian_of_row = np.unique(g, return_inverse=True)
-        per_gaussian = sp.csr_array((np.ones(K), (gaussian_of_row, np.arange(K))))
-
-        def summed(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
-            """(n_gaussians, a, b) per-Gaussian sums of ``w x y^T``."""
-            outer = (w[:, None, None] * X[:, :, None] * Y[:, None, :]).reshape(K, -1)
-            return np.asarray(per_gaussian @ outer).reshape(-1, X.shape[1], Y.shape[1])
-
-        H_xx = J_xi.T @ (w[:, None] * J_xi)
-        H_xn = summed(J_xi, nuisance)
-        H_nn = summed(nuisance, nuisance)
-
-        def reduced(n: int) -> np.ndarray:
-            """H_xx minus what the first ``n`` nuisance columns of every Gaussian explain."""
-            inv = np.linalg.pinv(H_nn[:, :n, :n], rcond=1e-9, hermitian=True)
-            H = H_xx - np.einsum("gik,gkl,gjl->ij", H_xn[:, :, :n], inv, H_xn[:, :, :n])
-            return 0.5 * (H + H.T)
-
-        return reduced(1), reduced(3)
+        T_cam_lidar = np.asarray(values[EXTRINSIC], dtype=float)
+        ok = np.zeros(len(self.obs), dtype=bool)
+        for t, rows in self._rows_of_frame.items():
+            T_cw = T_cam_lidar @ self.T_lidar_world[t]
+            p = proxy.means[self.obs.gaussian[rows]] @ T_cw[:3, :3].T + T_cw[:3, 3]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                uv, z = self.camera.project(p)
+            ok[rows] = (z > 0.1) & np.all(np.isfinite(uv), axis=1)
+        return ok
 
     def sample_groups(self, tile_px: int) -> np.ndarray:
         """Group id (K,) of every observation: one group per world cell of edge ``group_cell_m``.
@@ -419,8 +234,8 @@ def fitted_colors(block: PhotoConsistencyResidual, values: Mapping[str, np.ndarr
     zero = dict(values)
     zero["colors"] = np.zeros_like(colors)
     zero["exposure"] = np.tile([1.0, 0.0], (len(exposure), 1)).ravel()
-    intensity, _ = block.evaluate(zero, False, frozenset())  # I_t(u), 0 outside the image
-    ok = block.mask
+    intensity, _ = block.evaluate(zero, False, frozenset())  # I_t(u), 0 behind the camera
+    ok = block.in_front(values)
     gain = exposure[block.obs.frame, 0]
     target = (intensity - exposure[block.obs.frame, 1]) / np.where(gain != 0, gain, 1.0)
     g = block.obs.gaussian[ok]

@@ -1,0 +1,152 @@
+"""Data association for photo-consistency: which Gaussian is seen, unoccluded, in which frame.
+
+:func:`select_observations` renders the proxy's depth in each frame and keeps the views of
+Gaussians whose camera depth agrees with it, away from occluding contours, on image texture;
+:func:`contour_window_px` decides the contour window from how sharp the map is.
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..camera import Camera
+from ..mapping import surface_thickness
+from ..proxy import GaussianProxy
+from ..render import RenderConfig, render
+from ..residuals.base import ALPHA_THRESHOLD
+from ..sampling import image_gradients, sample_image
+
+#: contour window (px of the level) on a map whose surfaces are thicker than
+#: :data:`SHARP_MAP_THICKNESS_M` (real scans), and on a sharper one (synthetic, noise-free scans)
+CONTOUR_WINDOW_PX = 5
+CONTOUR_WINDOW_SHARP_PX = 3
+#: median local surface thickness (m) below which a map counts as sharp
+SHARP_MAP_THICKNESS_M = 0.005
+
+
+def contour_window_px(means_world: np.ndarray, neighbours: int) -> tuple[int, float]:
+    """(window px, median surface thickness m) of the contour test for a map of Gaussian centres (G, 3).
+
+    On a thick (real) map a Gaussian near a silhouette may lie a few pixels off it, so a wider
+    window drops more contour views; a sharp map needs only the narrow one.
+    """
+    thickness = surface_thickness(means_world, neighbours)
+    return (CONTOUR_WINDOW_PX if thickness > SHARP_MAP_THICKNESS_M else CONTOUR_WINDOW_SHARP_PX), thickness
+
+
+@dataclass(frozen=True)
+class Observations:
+    """Which Gaussian is seen in which frame: parallel arrays of length K.
+
+    Attributes
+    ----------
+    frame : (K,) frame index (into ``T_world_lidar`` and the exposures).
+    gaussian : (K,) Gaussian index.
+    pixel : (K, 2) pixel of the Gaussian's centre when selected (for image-tile groups).
+    """
+
+    frame: np.ndarray
+    gaussian: np.ndarray
+    pixel: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.frame)
+
+    @property
+    def n_gaussians(self) -> int:
+        """Number of distinct Gaussians observed."""
+        return len(np.unique(self.gaussian))
+
+
+def select_observations(
+    proxy: GaussianProxy,
+    camera: Camera,
+    T_cam_world: Mapping[int, np.ndarray],
+    images: Mapping[int, np.ndarray],
+    max_gaussians: int,
+    rng: np.random.Generator,
+    min_views: int = 3,
+    min_gradient: float = 0.02,
+    depth_margin: float = 0.05,
+    border_px: float = 3.0,
+    min_depth: float = 1.0,
+    render_config: RenderConfig = RenderConfig(),
+    priority: np.ndarray | None = None,
+    edge_window_px: int = CONTOUR_WINDOW_PX,
+) -> Observations:
+    """Gaussians seen unoccluded in at least ``min_views`` frames, drawn with weight ``|grad I|``.
+
+    Parameters
+    ----------
+    proxy : the current proxy (its rendered depth decides visibility).
+    camera : camera of the level images.
+    T_cam_world : frame -> (4, 4) camera pose under the current extrinsic.
+    images : frame -> (H, W) level image in [0, 1] (same frames as ``T_cam_world``).
+    max_gaussians : most Gaussians kept.
+    rng : random generator of the weighted draw.
+    min_views : frames a Gaussian must be seen in.
+    min_gradient : largest image gradient over its views a Gaussian needs, intensity per pixel
+        (flat regions carry no alignment signal).
+    depth_margin : relative depth agreement with the rendered depth that counts as visible.
+    border_px : projections closer than this to the image border are not used, pixels.
+    min_depth : Gaussians closer than this to the camera are not used, m.
+    edge_window_px : a view is used only when the rendered depth over this window around the
+        projection stays within ``depth_margin`` (no depth discontinuity, no sky): at an occluding
+        contour the image mixes foreground and background differently in each frame, which
+        biases the extrinsic (0 disables the test).
+    priority : (G,) uniform numbers in (0, 1], one per Gaussian, of the weighted draw (keys
+        ``log(priority) / gradient``); pass the same array every round so that the selection
+        changes only where visibility or gradients do. Drawn from ``rng`` when ``None``.
+
+    Returns
+    -------
+    Observations, sorted by Gaussian then frame.
+    """
+    n = len(proxy.means)
+    frames = sorted(T_cam_world)
+    visible = np.zeros((len(frames), n), dtype=bool)
+    pixels = np.zeros((len(frames), n, 2))
+    grad_max = np.zeros(n)
+    for k, t in enumerate(frames):
+        T = np.asarray(T_cam_world[t], dtype=float)
+        out = render(proxy, camera, T, None, None, False, render_config)
+        alpha = out.alpha.reshape(camera.height, camera.width)
+        depth = np.where(alpha > ALPHA_THRESHOLD, out.depth.reshape(alpha.shape) / np.maximum(alpha, 1e-12), 0.0)
+        p = proxy.means @ T[:3, :3].T + T[:3, 3]
+        front = p[:, 2] > min_depth
+        uv = np.zeros((n, 2))
+        uv[front], _ = camera.project(p[front])
+        ok = front & camera.in_image(uv, margin=border_px)
+        idx = np.flatnonzero(ok)
+        d = sample_image(depth, uv[idx])
+        seen = (d > 0) & (np.abs(d - p[idx, 2]) <= depth_margin * p[idx, 2])
+        if edge_window_px > 1:
+            kernel = np.ones((edge_window_px, edge_window_px), np.uint8)
+            far = np.where(depth > 0, depth, np.inf).astype(np.float32)
+            d_max = cv2.dilate(np.where(depth > 0, depth, 1e6).astype(np.float32), kernel)
+            d_min = cv2.erode(far, kernel)
+            ui = np.clip(np.rint(uv[idx, 0]).astype(np.int64), 0, camera.width - 1)
+            vi = np.clip(np.rint(uv[idx, 1]).astype(np.int64), 0, camera.height - 1)
+            seen &= (d_max[vi, ui] - d_min[vi, ui]) <= depth_margin * p[idx, 2]
+        idx = idx[seen]
+        visible[k, idx] = True
+        pixels[k, idx] = uv[idx]
+        g_u, g_v = image_gradients(np.asarray(images[t], dtype=float))
+        g = np.hypot(sample_image(g_u, uv[idx]), sample_image(g_v, uv[idx]))
+        grad_max[idx] = np.maximum(grad_max[idx], g)
+    views = visible.sum(axis=0)
+    eligible = np.flatnonzero((views >= min_views) & (grad_max >= min_gradient))
+    if len(eligible) > max_gaussians:
+        u = rng.uniform(size=len(eligible)) if priority is None else np.asarray(priority)[eligible]
+        keys = np.log(np.maximum(u, 1e-300)) / grad_max[eligible]
+        eligible = np.sort(eligible[np.argpartition(-keys, max_gaussians - 1)[:max_gaussians]])
+    k_idx, g_idx = np.nonzero(visible[:, eligible])
+    order = np.lexsort((k_idx, g_idx))
+    k_idx, g_idx = k_idx[order], eligible[g_idx[order]]
+    frame_ids = np.asarray(frames, dtype=np.int64)[k_idx]
+    return Observations(frame_ids, g_idx.astype(np.int64), pixels[k_idx, g_idx])
+
+
