@@ -2,7 +2,7 @@
 
 Runs the evaluation harness (:func:`lsq_calib.eval.run_eval`, one loop for both) from 5 seeded
 starts at exactly 2 deg / 0.2 m from the ground truth plus the axis-aligned start, with the
-default :class:`~lsq_calib.calibrate.CalibrationConfig`. The KITTI sample (30 real frames, no
+default :class:`~lsq_calib.config.CalibrationConfig`. The KITTI sample (30 real frames, no
 poses) gets its LiDAR poses from :mod:`lsq_calib.odometry`, cached in ``OUT/odometry/``. Prints
 per run E_r, E_t, the per-axis sigmas, wall time and peak memory, then the medians over the runs
 of each dataset next to the targets of issue 5, then the harness's summary table.
@@ -19,12 +19,12 @@ The result folder (``--out``, default ``out/benchmark_calibrate``) is overwritte
 from __future__ import annotations
 
 import argparse
-import logging
 import os
 import sys
-import warnings
 from pathlib import Path
 
+from lsq_calib.app import command_logging
+from lsq_calib.config_file import merge_config_file
 from lsq_calib.errors import LsqCalibError
 from lsq_calib.eval import EvalConfig, RunRecord, fmt, run_eval, summarise
 
@@ -93,15 +93,18 @@ def main(argv: list[str] | None = None) -> int:
                     help="synthetic default scene, the real KITTI sample, or both")
     ap.add_argument("--quick", action="store_true", help="one seeded start per dataset (no axis-aligned start)")
     ap.add_argument("--kitti", default=DEFAULT_SAMPLE, help="the KITTI sample folder (holds sequences/00)")
-    ap.add_argument("--config", type=Path, default=None, help="--config file of the harness (calibration section etc.)")
+    ap.add_argument("--config", type=Path, default=None,
+                    help="--config file of the harness (calibration, odometry, synthetic sections)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the random starts")
     ap.add_argument("--out", type=Path, default=Path("out/benchmark_calibrate"), help="result folder (overwritten)")
     ap.add_argument("-v", "--verbose", action="store_true", help="show the calibration log")
     args = ap.parse_args(argv)
-    warnings.filterwarnings("ignore", message="The TBB threading layer requires")
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                        format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    with command_logging(1 if args.verbose else 0):
+        return run_benchmark(args)
 
+
+def run_benchmark(args: argparse.Namespace) -> int:
+    """The benchmark of parsed arguments; returns the exit code."""
     datasets = []
     if args.dataset in ("synthetic", "both"):
         datasets.append("synthetic:default")
@@ -111,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
                         axis_aligned=not args.quick, seed=args.seed, ablations=("full",), out=args.out, force=True)
     try:
         if args.config is not None:
-            config = config.with_config_file(args.config)
+            config = merge_config_file(config, args.config)
     except LsqCalibError as exc:
         print(f"benchmark: error: {exc}", file=sys.stderr)
         return exc.exit_code

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lsq_calib.config import MapConfig
 from lsq_calib.datasets.kitti import load_kitti_odometry
 from lsq_calib.geometry import se3_inverse
 from lsq_calib.odometry import cached_lidar_poses
@@ -42,7 +43,8 @@ def median_time(fn, runs: int) -> tuple[float, object]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--root", default=DEFAULT_ROOT)
-    ap.add_argument("--voxel", type=float, default=ProxyConfig().voxel_size)
+    ap.add_argument("--voxel", type=float, default=MapConfig().voxel_size_m,
+                    help="voxel of the proxy, m (the calibration's calibration.map.voxel_size_m)")
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--samples", type=int, default=5000)
     ap.add_argument("--cache", default="out/odometry_kitti_sample.npz")
@@ -75,11 +77,11 @@ def main() -> None:
     for label, cfg in (("default footprint 2.5 sigma", config),
                        ("footprint 3.0 sigma", RenderConfig(footprint_sigma=3.0))):
         render(proxy, cam, T_cam_world, None, 0, config=cfg)
-        t_fwd, out = median_time(lambda: render(proxy, cam, T_cam_world, None, 0, config=cfg), args.runs)
+        t_fwd, out = median_time(lambda cfg=cfg: render(proxy, cam, T_cam_world, None, 0, config=cfg), args.runs)
         print(f"full image {cam.width}x{cam.height}, {label}: visible Gaussians {out.n_visible}, pairs {out.n_pairs}, "
               f"pairs composited {out.n_pairs_used}, pixels with alpha > 0.5: {(out.alpha > 0.5).mean():.1%}")
         print(f"  forward: median {t_fwd:.3f} s over {args.runs} runs")
-        t_jac, outj = median_time(lambda: render(proxy, cam, T_cam_world, None, 0, want_jacobians=True, config=cfg),
+        t_jac, outj = median_time(lambda cfg=cfg: render(proxy, cam, T_cam_world, None, 0, want_jacobians=True, config=cfg),
                                   args.runs)
         nnz = {k: v.nnz for k, v in outj.param_jacobians.items()}
         print(f"  forward + all Jacobians: median {t_jac:.3f} s; nnz {nnz} (total {sum(nnz.values())})")

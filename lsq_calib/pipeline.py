@@ -1,4 +1,5 @@
-"""The pipeline: the only code that opens datasets, writes result folders and draws pictures.
+"""The calibration run of ``lsq-calib``: the only code that writes a calibration result folder
+and draws its pictures.
 
 Stages of :func:`run`: open the dataset, obtain LiDAR poses (the dataset's own, or LiDAR
 odometry cached in the result folder), choose the initial extrinsic, calibrate
@@ -9,64 +10,33 @@ alignment, proxy render, convergence plot, coloured point cloud).
 """
 from __future__ import annotations
 
-import json
 import logging
 import time
-from dataclasses import asdict, dataclass, field, replace
-from datetime import datetime
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
-from .calibrate import CalibrationConfig, CalibrationResult
+from .app import open_sequence, prepare_out_dir, with_odometry_poses, write_json
+from .calibrate import CalibrationResult
+from .config import CalibrationConfig
 from .datasets.base import Sequence
 from .datasets.synthetic import PRESETS, SyntheticConfig
-from .errors import ConfigError, InputError, LsqCalibError
+from .errors import LsqCalibError
+from .findings import Finding, flagging
 from .geometry import se3_inverse
 from .initial import resolve_initial_extrinsic
 from .metrics import calibration_error
-from .odometry import OdometryConfig, cached_lidar_poses
-from .report import kitti_calib_line, result_dict, ros2_static_transform_command, rotation_to_rpy_deg, to_jsonable
+from .odometry import OdometryConfig
+from .report import kitti_calib_line, result_dict, ros2_static_transform_command, rotation_to_rpy_deg
 
 log = logging.getLogger(__name__)
-
-#: ``--ablation`` names -> the :class:`CalibrationConfig` switch each turns off
-ABLATIONS: dict[str, str] = {
-    "no-decoupling": "gradient_decoupling",
-    "no-dense-depth": "dense_depth",
-    "no-soft-mask": "soft_mask",
-    "no-reprojection": "reprojection",
-    "no-edges": "edge_alignment",
-}
-ABLATION_HELP = (
-    "comma list of components to switch off (the paper's ablations): no-decoupling (one joint LM "
-    "over geometry, appearance and extrinsic instead of the block-coordinate schedule), "
-    "no-dense-depth (sparse LiDAR depth only), no-soft-mask (dense depth without the volumetric "
-    "soft mask), no-reprojection (no multi-frame reprojection term), no-edges (no LiDAR-to-image "
-    "edge alignment term)"
-)
 
 #: frame ids of the LiDAR and camera in ``ros2_static_transform.txt``
 ROS_PARENT_FRAME = "lidar"
 ROS_CHILD_FRAME = "camera"
-
-
-def parse_ablation(text: str | None) -> dict[str, bool]:
-    """``"no-dense-depth,no-soft-mask"`` -> ``{"dense_depth": False, "soft_mask": False}``.
-
-    Raises :class:`ConfigError` for an unknown name.
-    """
-    if text is None or not text.strip():
-        return {}
-    out: dict[str, bool] = {}
-    for name in (part.strip() for part in text.split(",")):
-        if not name:
-            continue
-        if name not in ABLATIONS:
-            raise ConfigError(f"--ablation '{name}' is not known; choose from {', '.join(ABLATIONS)}")
-        out[ABLATIONS[name]] = False
-    return out
 
 
 @dataclass(frozen=True)
@@ -75,12 +45,13 @@ class RunConfig:
 
     Attributes
     ----------
-    dataset, seq, root, path, frames, camera : which data (see :func:`open_sequence`).
+    dataset, seq, root, path, frames, camera : which data (see :func:`lsq_calib.app.open_sequence`).
     init : ``--init`` specification (:func:`lsq_calib.initial.resolve_initial_extrinsic`).
     seed : seed of the initial perturbation (the calibration's own seed is ``calibration.seed``).
     out, force : result folder, and whether a non-empty one may be written into.
     synthetic, odometry, calibration : settings of the synthetic scene, the LiDAR odometry (data
-        without poses) and :func:`lsq_calib.calibrate.calibrate` (proxy and renderer included).
+        without poses) and :func:`lsq_calib.calibrate.calibrate`; a ``--config`` file sets them
+        (:func:`lsq_calib.config_file.merge_config_file`).
     overlay_frames : frames of the before/after overlays and edge views (evenly spread).
     ply_frames : views that colour the point cloud (evenly spread).
     ply_voxel_size : voxel of the coloured point cloud, m.
@@ -110,37 +81,6 @@ class RunConfig:
     edge_window: int = 0
     edge_fill_px: int = 3
 
-    def with_config_file(self, path: Path) -> "RunConfig":
-        """This config with the sections of a ``--config`` file applied (see :mod:`.config_file`).
-
-        ``calibration`` sets :class:`CalibrationConfig` fields; ``proxy`` and ``render`` (top-level
-        sections, or mappings inside ``calibration``) set its ``proxy`` and ``render`` fields.
-        """
-        from .config_file import apply_overrides, read_config_file
-
-        sections = read_config_file(path)
-        out = self
-        for name in ("synthetic", "odometry"):
-            if name in sections:
-                out = replace(out, **{name: apply_overrides(getattr(out, name), sections[name], name)})
-        calibration = out.calibration
-        cal_section = dict(sections.get("calibration", {}))
-        nested = {name: cal_section.pop(name) for name in ("proxy", "render") if isinstance(cal_section.get(name), dict)}
-        if cal_section:
-            calibration = apply_overrides(calibration, cal_section, "calibration")
-        for name in ("proxy", "render"):
-            for where, values in ((f"calibration.{name}", nested.get(name)), (name, sections.get(name))):
-                if values:
-                    calibration = replace(calibration, **{name: apply_overrides(getattr(calibration, name), values, where)})
-        return replace(out, calibration=calibration)
-
-    def with_ablation(self, text: str | None) -> "RunConfig":
-        """This config with the ``--ablation`` switches turned off."""
-        switches = parse_ablation(text)
-        if not switches:
-            return self
-        return replace(self, calibration=replace(self.calibration, **switches))
-
 
 @dataclass(frozen=True)
 class RunSummary:
@@ -155,8 +95,8 @@ class RunSummary:
     edge_alignment_px : ``{"init": .., "final": ..}`` mean distance (px) of LiDAR depth edges to
         image edges over the overlay frames (NaN when no edges were found).
     files : names of the files written.
-    problem : the poorly constrained direction the covariance found, or ``None``; the CLI ends
-        with exit code 4 and this message after the files are written.
+    problems : the findings of the result that flag it (:func:`lsq_calib.findings.flagging`), in
+        order; the CLI ends with :func:`lsq_calib.findings.exit_code` after the files are written.
     """
 
     out_dir: Path
@@ -168,17 +108,20 @@ class RunSummary:
     timings_s: dict[str, float]
     edge_alignment_px: dict[str, float]
     files: tuple[str, ...]
-    problem: str | None
+    problems: tuple[Finding, ...]
 
     def table(self) -> str:
         """The final summary for the terminal."""
         r = self.result
+        schedule = r.config.schedule
         rows: list[tuple[str, str]] = [
             ("dataset", f"{self.dataset} ({self.n_frames} frames)"),
             ("poses", self.pose_source),
             ("initial extrinsic", self.init_source),
-            ("residual terms", ", ".join(r.active_terms) + ("" if r.config.gradient_decoupling else "; joint LM (no decoupling)")),
+            ("residual terms", ", ".join(r.active_terms) + ("" if schedule.decoupled else "; joint LM (no decoupling)")),
         ]
+        if r.decisions:
+            rows.append(("decided", ", ".join(f"{k} {_short(v)}" for k, v in r.decisions.items())))
         for name, T in (("T_cam_lidar", r.T_cam_lidar), ("T_lidar_cam", r.T_lidar_cam)):
             t = T[:3, 3]
             roll, pitch, yaw = rotation_to_rpy_deg(T[:3, :3])
@@ -196,7 +139,7 @@ class RunSummary:
         ea = self.edge_alignment_px
         rows.append(("edge distance", f"{ea.get('init', float('nan')):.2f} -> {ea.get('final', float('nan')):.2f} px "
                                       "(LiDAR depth edges to image edges, mean)"))
-        rows.append(("converged", "yes" if r.converged else f"no (stopped by max_rounds={r.config.max_rounds})"))
+        rows.append(("converged", "yes" if r.converged else f"no (stopped by max_rounds={schedule.max_rounds})"))
         for k, w in enumerate(r.warnings):
             rows.append(("warnings" if k == 0 else "", w if len(w) <= 200 else w[:197] + "..."))
         rows.append(("time", ", ".join(f"{k} {v:.1f} s" for k, v in self.timings_s.items())))
@@ -205,36 +148,14 @@ class RunSummary:
         return "\n".join(f"{k.ljust(width)}  {v}" for k, v in rows)
 
 
-def open_sequence(config: RunConfig) -> Sequence:
-    """The dataset a run config names, frame selection applied."""
-    if config.dataset == "synthetic":
-        from .datasets.synthetic import load_synthetic
-
-        return load_synthetic(config.synthetic, frames=config.frames)
-    from .datasets.registry import open_dataset
-
-    return open_dataset(
-        config.dataset, root=config.root, seq=config.seq, camera=config.camera, frames=config.frames, path=config.path
-    )
-
-
-def prepare_out_dir(out: Path | None, dataset: str, force: bool) -> Path:
-    """Create the result folder; refuse an existing non-empty one unless ``force``."""
-    if out is None:
-        out = Path("outputs") / f"{dataset}-{datetime.now():%Y%m%d-%H%M%S}"
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise InputError(out, "result path exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not force:
-        raise InputError(out, "result folder exists and is not empty; choose another --out or pass --force")
-    out.mkdir(parents=True, exist_ok=True)
-    return out
-
-
-def write_json(path: Path, data: Any) -> Path:
-    """Write ``data`` as indented JSON (NaN and infinities as ``null``); returns the path."""
-    path.write_text(json.dumps(to_jsonable(data), indent=2, allow_nan=False) + "\n")
-    return path
+def _short(value: Any) -> str:
+    """A decision's value for the summary table (long lists cut)."""
+    if isinstance(value, bool):
+        return "on" if value else "off"
+    if isinstance(value, (list, tuple)):
+        items = [_short(v) for v in value]
+        return "[" + ", ".join(items if len(items) <= 6 else items[:5] + [f"... ({len(items)})"]) + "]"
+    return f"{value:.3g}" if isinstance(value, float) else str(value)
 
 
 def _progress(show: bool, desc: str):
@@ -253,15 +174,6 @@ def _progress(show: bool, desc: str):
     return update, bar.close
 
 
-def expected_stage_count(config: CalibrationConfig) -> int:
-    """Upper bound of the progress texts :func:`~lsq_calib.calibrate.calibrate` sends (proxy + LM stages)."""
-    per_round = 2 if config.gradient_decoupling else 1
-    prefit = 1 if config.appearance_prefit_iterations > 0 else 0
-    n_edge_levels = sum(config.edges_only(s) for s in config.pyramid_scales)
-    n_full_levels = len(config.pyramid_scales) - n_edge_levels
-    return 1 + n_edge_levels + n_full_levels * (prefit + config.max_rounds * per_round)
-
-
 def _stage_progress(show: bool, total: int, desc: str) -> tuple[Callable[[str], None], Callable[[], None]]:
     """A callback taking one text per step: a tqdm bar over ``total`` steps (or log lines), and its closer."""
     if not show:
@@ -278,22 +190,6 @@ def _stage_progress(show: bool, total: int, desc: str) -> tuple[Callable[[str], 
         bar.set_postfix_str(text)
 
     return say, bar.close
-
-
-def poorly_constrained_message(result: CalibrationResult) -> str | None:
-    """The finding that makes a run end with exit code 4 (after its files), or ``None``.
-
-    A run is flagged when the eigen report of the covariance has warnings, or a warning of the
-    result says a direction is poorly constrained.
-    """
-    findings: list[str] = []
-    if result.eigen is not None:
-        findings += list(result.eigen.warnings)
-    findings += [w for w in result.warnings if "poorly constrained" in w and w not in findings]
-    if not findings:
-        return None
-    named = [w for w in findings if "poorly constrained" in w]
-    return (named or findings)[0]
 
 
 def _evenly_spread(n: int, k: int) -> list[int]:
@@ -323,7 +219,15 @@ def write_edge_views(sequence: Sequence, T_init: np.ndarray, T_final: np.ndarray
     Returns the PNG paths and the mean edge distance (px) over the frames for ``"init"`` and ``"final"``.
     """
     from .mapping import accumulate_scans
-    from .viz import depth_discontinuities, edge_alignment_px, edge_overlay, image_edges, save_png, stack_labelled, zbuffer_depth_image
+    from .viz import (
+        depth_discontinuities,
+        edge_alignment_px,
+        edge_overlay,
+        image_edges,
+        save_png,
+        stack_labelled,
+        zbuffer_depth_image,
+    )
 
     paths: list[Path] = []
     scores: dict[str, list[float]] = {"init": [], "final": []}
@@ -348,13 +252,14 @@ def write_edge_views(sequence: Sequence, T_init: np.ndarray, T_final: np.ndarray
 
 
 def write_proxy_render(result: CalibrationResult, sequence: Sequence, out_dir: Path, frame: int = 0) -> Path:
-    """Image, rendered colour and rendered depth of ``result.proxy`` at the calibrated extrinsic (full image)."""
+    """Image, rendered colour and rendered depth of ``result.proxy`` at the calibrated extrinsic
+    (full image; the renderer at its defaults, as the calibration runs it)."""
     from .render import render
     from .viz import render_pictures, save_png, stack_labelled
 
     camera = sequence.camera
     out = render(result.proxy, camera, _T_cam_world(result.T_cam_lidar, sequence.T_world_lidar[frame]),
-                 frame_index=frame if frame < result.proxy.exposure.shape[0] else None, config=result.config.render)
+                 frame_index=frame if frame < result.proxy.exposure.shape[0] else None)
     colour, depth = render_pictures(out.color, out.depth, out.alpha, camera.width, camera.height)
     fid = int(sequence.frame_ids[frame])
     return save_png(out_dir / f"proxy_render_{fid:06d}.png", stack_labelled(
@@ -390,13 +295,10 @@ def run(config: RunConfig, show_progress: bool = False) -> RunSummary:
     DegenerateError, DivergedError : from :func:`~lsq_calib.calibrate.calibrate`; ``run.json``
         then records the error.
     """
-    from .calibrate import calibrate
-
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    sequence = open_sequence(config)
-    if len(sequence) < 2:
-        raise ConfigError(f"{sequence.name}: calibration needs at least 2 frames, the selection has {len(sequence)}")
+    sequence = open_sequence(config.dataset, synthetic=config.synthetic, root=config.root, seq=config.seq,
+                             path=config.path, camera=config.camera, frames=config.frames)
     out_dir = prepare_out_dir(config.out, config.dataset, config.force)
     timings["load"] = time.perf_counter() - t0
     log.info("dataset %s: %d frames, camera %dx%d", sequence.name, len(sequence), sequence.camera.width, sequence.camera.height)
@@ -404,18 +306,7 @@ def run(config: RunConfig, show_progress: bool = False) -> RunSummary:
     t = time.perf_counter()
     odometry_diag = None
     if not sequence.has_poses:
-        update, close = _progress(show_progress, "LiDAR odometry")
-        try:
-            odo = cached_lidar_poses(sequence, out_dir / "lidar_odometry.npz", config.odometry, update)
-        finally:
-            close()
-        sequence = sequence.with_poses(odo.T_world_lidar, "lidar odometry (scan-to-map point-to-plane ICP)")
-        odometry_diag = {
-            "fitness": odo.fitness,
-            "inlier_rmse_m": odo.inlier_rmse,
-            "median_inlier_rmse_m": float(np.nanmedian(odo.inlier_rmse)),
-            "path_length_m": odo.path_length,
-        }
+        sequence, odometry_diag = _odometry_poses(sequence, out_dir, config, show_progress)
         timings["odometry"] = time.perf_counter() - t
 
     T_init, init_source = resolve_initial_extrinsic(config.init, sequence, config.seed)
@@ -439,19 +330,78 @@ def run(config: RunConfig, show_progress: bool = False) -> RunSummary:
     }
 
     t = time.perf_counter()
-    say, close = _stage_progress(show_progress, expected_stage_count(config.calibration), "calibration")
-    try:
-        result = calibrate(sequence, config.calibration, T_init, say)
-    except LsqCalibError as exc:
-        run_info["timings_s"] = timings
-        run_info["error"] = f"{exc.__class__.__name__}: {exc}"
-        write_json(out_dir / "run.json", run_info)
-        raise
-    finally:
-        close()
+    result = _calibrate(sequence, config.calibration, T_init, show_progress, out_dir, {**run_info, "timings_s": timings})
     timings["calibration"] = time.perf_counter() - t
 
     t = time.perf_counter()
+    pictures, edge_scores, cloud_stats = _write_pictures(sequence, T_init, result, out_dir, config, show_progress)
+    timings["pictures"] = time.perf_counter() - t
+
+    # phases in order, the calibration split into its own phases
+    phases = {k: timings[k] for k in ("load", "odometry") if k in timings}
+    for key in ("proxy", "data", "optimisation", "covariance"):
+        if key in result.timings_s:
+            phases[key] = result.timings_s[key]
+    phases["pictures"] = timings["pictures"]
+    phases["total"] = time.perf_counter() - t0
+    run_info.update({
+        "timings_s": {**phases, "calibration": timings["calibration"]},
+        "edge_alignment_px": edge_scores,
+        "coloured_cloud": cloud_stats,
+        "pictures": pictures,
+    })
+    problems = tuple(flagging(result.findings))
+    _write_results(out_dir, result, run_info, problems)
+    return RunSummary(
+        out_dir=out_dir,
+        dataset=sequence.name,
+        n_frames=len(sequence),
+        pose_source=sequence.pose_source,
+        init_source=init_source,
+        result=result,
+        timings_s=phases,
+        edge_alignment_px=edge_scores,
+        files=tuple(sorted(p.name for p in out_dir.iterdir())),
+        problems=problems,
+    )
+
+
+def _odometry_poses(sequence: Sequence, out_dir: Path, config: RunConfig,
+                    show_progress: bool) -> tuple[Sequence, dict[str, Any]]:
+    """The sequence with LiDAR odometry poses (cached in the result folder) and their diagnostics."""
+    update, close = _progress(show_progress, "LiDAR odometry")
+    try:
+        sequence, odo = with_odometry_poses(sequence, out_dir / "lidar_odometry.npz", config.odometry, update)
+    finally:
+        close()
+    return sequence, {
+        "fitness": odo.fitness,
+        "inlier_rmse_m": odo.inlier_rmse,
+        "median_inlier_rmse_m": float(np.nanmedian(odo.inlier_rmse)),
+        "path_length_m": odo.path_length,
+    }
+
+
+def _calibrate(sequence: Sequence, calibration: CalibrationConfig, T_init: np.ndarray, show_progress: bool,
+               out_dir: Path, run_info: dict[str, Any]) -> CalibrationResult:
+    """:func:`~lsq_calib.calibrate.calibrate` with a progress bar; an error is recorded in ``run.json``, then raised."""
+    from .calibrate import calibrate
+    from .schedule import max_stage_count
+
+    say, close = _stage_progress(show_progress, max_stage_count(calibration), "calibration")
+    try:
+        return calibrate(sequence, calibration, T_init, say)
+    except LsqCalibError as exc:
+        write_json(out_dir / "run.json", {**run_info, "error": f"{exc.__class__.__name__}: {exc}"})
+        raise
+    finally:
+        close()
+
+
+def _write_pictures(sequence: Sequence, T_init: np.ndarray, result: CalibrationResult, out_dir: Path,
+                    config: RunConfig, show_progress: bool) -> tuple[list[str], dict[str, float], dict[str, int]]:
+    """Overlays, edge views, proxy render, convergence plot and coloured cloud: (file names,
+    edge distances, cloud statistics)."""
     frames = _evenly_spread(len(sequence), config.overlay_frames)
     say, close = _stage_progress(show_progress, 6, "pictures")
     try:
@@ -475,38 +425,17 @@ def run(config: RunConfig, show_progress: bool = False) -> RunSummary:
         say("done")
     finally:
         close()
-    timings["pictures"] = time.perf_counter() - t
+    return pictures, edge_scores, cloud_stats
 
-    # phases in order, the calibration split into its own phases
-    phases = {k: timings[k] for k in ("load", "odometry") if k in timings}
-    for key in ("proxy", "data", "optimisation", "covariance"):
-        if key in result.timings_s:
-            phases[key] = result.timings_s[key]
-    phases["pictures"] = timings["pictures"]
-    phases["total"] = time.perf_counter() - t0
-    run_info.update({
-        "timings_s": {**phases, "calibration": timings["calibration"]},
-        "edge_alignment_px": edge_scores,
-        "coloured_cloud": cloud_stats,
-        "pictures": pictures,
-    })
+
+def _write_results(out_dir: Path, result: CalibrationResult, run_info: dict[str, Any],
+                   problems: tuple[Finding, ...]) -> None:
+    """``result.json``, ``calib_kitti.txt``, ``ros2_static_transform.txt`` and ``run.json``."""
     write_json(out_dir / "result.json", result_dict(result, run_info))
     (out_dir / "calib_kitti.txt").write_text(kitti_calib_line(result.T_cam_lidar) + "\n")
     (out_dir / "ros2_static_transform.txt").write_text(
         ros2_static_transform_command(result.T_lidar_cam, ROS_PARENT_FRAME, ROS_CHILD_FRAME) + "\n")
-    problem = poorly_constrained_message(result)
-    write_json(out_dir / "run.json", {**run_info, "converged": result.converged, "warnings": result.warnings,
-                                      "poorly_constrained": problem, "n_gaussians": result.n_gaussians})
-    files = tuple(sorted(p.name for p in out_dir.iterdir()))
-    return RunSummary(
-        out_dir=out_dir,
-        dataset=sequence.name,
-        n_frames=len(sequence),
-        pose_source=sequence.pose_source,
-        init_source=init_source,
-        result=result,
-        timings_s=phases,
-        edge_alignment_px=edge_scores,
-        files=files,
-        problem=problem,
-    )
+    write_json(out_dir / "run.json", {
+        **run_info, "converged": result.converged, "warnings": list(result.warnings),
+        "findings": [f.as_dict() for f in result.findings], "decisions": dict(result.decisions),
+        "poorly_constrained": problems[0].message if problems else None, "n_gaussians": result.n_gaussians})

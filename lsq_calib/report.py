@@ -185,7 +185,10 @@ def result_dict(result: Any, run_info: dict[str, Any] | None = None) -> dict[str
 
     Returns
     -------
-    dict of plain JSON types (NaN covariances become ``None``).
+    dict of plain JSON types (NaN covariances become ``None``). ``findings`` holds the typed
+    findings (:meth:`lsq_calib.findings.Finding.as_dict`: kind, message, data), ``warnings``
+    their messages, ``decisions`` what the run decided apart from what was asked (the contour
+    window, whether the edge term ran, ...) and ``config`` exactly the settings asked for.
     """
     T_cam_lidar = _check_transform(result.T_cam_lidar)
     T_lidar_cam = _check_transform(result.T_lidar_cam)
@@ -219,6 +222,8 @@ def result_dict(result: Any, run_info: dict[str, Any] | None = None) -> dict[str
         "eigen": _eigen_dict(result.eigen),
         "geometric_support": _support_dict(result.geometric_support),
         "warnings": list(result.warnings),
+        "findings": [f.as_dict() for f in result.findings],
+        "decisions": dict(result.decisions),
         "errors_vs_ground_truth": errors,
         "pose_source": result.pose_source,
         "active_terms": list(result.active_terms),

@@ -13,12 +13,14 @@ import numpy as np
 import pytest
 
 import lsq_calib.calibrate as calibrate_module
-from lsq_calib.cli import build_parser, main
+from lsq_calib.ablations import ABLATIONS
+from lsq_calib.cli import build_parser, main, run_config_from_args
+from lsq_calib.config import CalibrationConfig
 from lsq_calib.covariance import eigen_report
 from lsq_calib.datasets.io import read_image, read_key_value_file
 from lsq_calib.errors import DegenerateError, DivergedError
+from lsq_calib.findings import FLAGGED_EXIT_CODE, FLAGGING_KINDS, Finding, FindingKind
 from lsq_calib.geometry import se3_inverse
-from lsq_calib.pipeline import ABLATIONS, RunConfig, parse_ablation
 from lsq_calib.report import quaternion_xyzw_to_rotation, rpy_deg_to_rotation
 
 DATA = Path(__file__).resolve().parents[1] / "data"
@@ -56,9 +58,9 @@ def test_help_explains_options_with_units(capsys: pytest.CaptureFixture) -> None
     with pytest.raises(SystemExit) as exc:
         build_parser().parse_args(["--help"])
     assert exc.value.code == 0
-    text = capsys.readouterr().out
-    for word in ("--dataset", "--frames", "--init", "--ablation", "no-dense-depth", "degrees", "metres",
-                 "exit codes", "poorly constrained", "eval"):
+    text = " ".join(capsys.readouterr().out.split())  # argparse wraps at the terminal width
+    for word in ("--dataset", "--frames", "--init", "--ablation", "no-dense-depth", "rendered-photometric",
+                 "degrees", "metres", "exit codes", "poorly constrained", "unobserved", "eval"):
         assert word in text, word
 
 
@@ -66,8 +68,12 @@ def test_run_writes_every_result_file(tiny_run) -> None:
     code, out, stdout, stderr = tiny_run
     # 3 frames, one round per level: whether the covariance flags a direction depends on the solver;
     # the exit code must say which (0, or 4 with a one-line message after the files are written)
-    flagged = json.loads((out / "run.json").read_text())["poorly_constrained"]
-    messages = [l for l in stderr.splitlines() if l.startswith("lsq-calib: error")]
+    run = json.loads((out / "run.json").read_text())
+    flagged = run["poorly_constrained"]
+    kinds = {f["kind"] for f in run["findings"]}
+    assert bool(flagged) == bool(kinds & {k.value for k in FLAGGING_KINDS})
+    assert run["warnings"] == [f["message"] for f in run["findings"]] and "contour_window_px" in run["decisions"]
+    messages = [line for line in stderr.splitlines() if line.startswith("lsq-calib: error")]
     if flagged:
         assert code == 4 and len(messages) == 1 and flagged in messages[0], stderr
     else:
@@ -101,8 +107,8 @@ def test_run_writes_every_result_file(tiny_run) -> None:
 def test_result_json_content(tiny_run) -> None:
     _, out, _, _ = tiny_run
     data = json.loads((out / "result.json").read_text())
-    for key in ("T_cam_lidar", "T_lidar_cam", "covariance", "eigen", "warnings", "pose_source", "stages",
-                "timings_s", "config", "errors_vs_ground_truth", "converged", "run"):
+    for key in ("T_cam_lidar", "T_lidar_cam", "covariance", "eigen", "warnings", "findings", "decisions",
+                "pose_source", "stages", "timings_s", "config", "errors_vs_ground_truth", "converged", "run"):
         assert key in data, key
     T = np.asarray(data["T_cam_lidar"]["matrix"])
     T_inv = np.asarray(data["T_lidar_cam"]["matrix"])
@@ -125,15 +131,20 @@ def test_result_json_content(tiny_run) -> None:
     for s in data["stages"]:
         assert s["cost_history"][0] == pytest.approx(s["initial_cost"]) and s["cost_history"][-1] == pytest.approx(s["final_cost"])
     assert "synthetic" in data["pose_source"]
-    # the effective config: the --config file's calibration and proxy sections, and --seed
+    # the config asked for: the --config file's calibration section, and --seed; what the run
+    # decided is apart from it
     cal = data["config"]
-    assert cal["pyramid_scales"] == [1.0] and cal["max_rounds"] == 1 and cal["reprojection"] is False
-    assert cal["proxy"]["voxel_size"] == 0.3 and cal["proxy"]["grayscale"] is True and cal["seed"] == 1
+    assert cal["schedule"]["pyramid_scales"] == [1.0] and cal["schedule"]["max_rounds"] == 1
+    assert cal["map"]["voxel_size_m"] == 0.3 and cal["image"]["min_views"] == 2 and cal["seed"] == 1
+    assert data["decisions"]["pyramid_scales"] == [1.0] and "contour_window_px" in data["decisions"]
+    assert data["warnings"] == [f["message"] for f in data["findings"]]
+    assert all(set(f) == {"kind", "message", "data"} and f["kind"] in {k.value for k in FindingKind}
+               for f in data["findings"])
     run = data["run"]
     assert run["init_source"].startswith("ground truth perturbed by 2 deg") and len(run["frame_ids"]) == 3
     assert set(run["edge_alignment_px"]) == {"init", "final"}
     config = json.loads((out / "config.json").read_text())
-    assert config["synthetic"]["n_frames"] == 3 and config["calibration"]["proxy"]["voxel_size"] == 0.3
+    assert config["synthetic"]["n_frames"] == 3 and config["calibration"]["map"]["voxel_size_m"] == 0.3
 
 
 def test_kitti_line_and_ros_command_match_the_result(tiny_run) -> None:
@@ -154,13 +165,20 @@ def test_kitti_line_and_ros_command_match_the_result(tiny_run) -> None:
     np.testing.assert_allclose(T_pub @ T_cam_lidar, np.eye(4), atol=1e-9)
 
 
+def _config(*argv: str):
+    return run_config_from_args(build_parser().parse_args(list(argv)))
+
+
 def test_ablation_names_map_to_the_config() -> None:
-    assert parse_ablation("no-decoupling, no-soft-mask") == {"gradient_decoupling": False, "soft_mask": False}
-    config = RunConfig().with_ablation(",".join(ABLATIONS))
-    cal = config.calibration
-    assert not (cal.gradient_decoupling or cal.dense_depth or cal.soft_mask or cal.reprojection)
-    assert RunConfig().with_ablation(None) == RunConfig()
-    assert RunConfig().with_ablation("no-dense-depth").calibration.soft_mask is True
+    switches_off = [name for name in ABLATIONS if name.startswith("no-")]
+    cal = _config("--ablation", ",".join(switches_off)).calibration
+    assert not (cal.schedule.decoupled or cal.depth.dense or cal.depth.soft_mask or cal.image.edges)
+    assert _config().calibration == CalibrationConfig() == _config("--ablation", "full").calibration
+    assert _config("--ablation", "no-dense-depth").calibration.depth.soft_mask is True
+    assert _config("--ablation", "rendered-photometric").calibration.experimental.rendered_photometric is True
+    # on top of the --config file, and --seed wins over its calibration.seed
+    cal = _config("--config", str(TINY), "--ablation", "no-edges", "--seed", "7").calibration
+    assert cal.schedule.max_rounds == 1 and cal.image.edges is False and cal.image.min_views == 2 and cal.seed == 7
 
 
 class _Stop(Exception):
@@ -180,12 +198,12 @@ def _stub_calibrate(monkeypatch: pytest.MonkeyPatch, exc: Exception) -> list:
 
 def test_ablation_option_reaches_calibrate_and_degenerate_exits_4(tmp_path: Path, monkeypatch, capsys) -> None:
     seen = _stub_calibrate(monkeypatch, DegenerateError("only 12 Gaussians are seen in 2 frames"))
-    code = main(START + ["--ablation", "no-dense-depth,no-reprojection", "--out", str(tmp_path / "o")])
+    code = main(START + ["--ablation", "no-dense-depth,no-edges", "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
     assert code == 4
-    assert seen[0].dense_depth is False and seen[0].reprojection is False and seen[0].gradient_decoupling is True
-    assert seen[0].max_rounds == 1  # the --config file's calibration section still applies
-    lines = [l for l in err.strip().splitlines() if not l.startswith("lsq-calib: no --dataset")]
+    assert seen[0].depth.dense is False and seen[0].image.edges is False and seen[0].schedule.decoupled is True
+    assert seen[0].schedule.max_rounds == 1  # the --config file's calibration section still applies
+    lines = [line for line in err.strip().splitlines() if not line.startswith("lsq-calib: no --dataset")]
     assert lines == ["lsq-calib: error: only 12 Gaussians are seen in 2 frames"]
     assert "only 12 Gaussians" in json.loads((tmp_path / "o" / "run.json").read_text())["error"]
     # -v shows the log
@@ -198,6 +216,15 @@ def test_unknown_ablation_is_a_bad_option(tmp_path: Path, capsys) -> None:
     assert main(START + ["--ablation", "no-magic", "--out", str(tmp_path / "o")]) == 3
     err = capsys.readouterr().err
     assert "no-magic" in err and "no-soft-mask" in err and not (tmp_path / "o").exists()
+    assert main(START + ["--ablation", "no-reprojection", "--out", str(tmp_path / "o")]) == 3
+    err = capsys.readouterr().err
+    assert "'no-reprojection' was removed: the reprojection term was removed" in err and not (tmp_path / "o").exists()
+
+
+def test_usage_errors_are_bad_options(capsys) -> None:
+    assert main(["--seed", "many"]) == 3
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("lsq-calib: error: argument --seed")
 
 
 def test_diverged_exits_5(tmp_path: Path, monkeypatch, capsys) -> None:
@@ -214,7 +241,10 @@ def test_poorly_constrained_direction_writes_files_then_exits_4(tmp_path: Path, 
         result = real(sequence, config, T_init, progress)
         cov = np.diag([1e-6, 1e-6, 0.04, 1e-8, 1e-8, 1e-8])  # rho_z: 20 cm
         report = eigen_report(cov)
-        return replace(result, covariance=cov, eigen=report, warnings=result.warnings + report.warnings,
+        flagged = tuple(Finding(FindingKind.POORLY_CONSTRAINED, text, {"directions": list(report.poorly_constrained)})
+                        for text in report.warnings)
+        kept = tuple(f for f in result.findings if f.kind not in FLAGGING_KINDS)  # those of the replaced covariance go
+        return replace(result, covariance=cov, eigen=report, findings=kept + flagged,
                        std_translation_m=report.std[:3], std_rotation_deg=report.std[3:])
 
     monkeypatch.setattr(calibrate_module, "calibrate", flagged)
@@ -224,12 +254,13 @@ def test_poorly_constrained_direction_writes_files_then_exits_4(tmp_path: Path, 
     assert code == 4
     names = {p.name for p in out.iterdir()}
     assert FILES <= names
-    message = [l for l in captured.err.splitlines() if l.startswith("lsq-calib: error")]
+    message = [line for line in captured.err.splitlines() if line.startswith("lsq-calib: error")]
     assert len(message) == 1 and "rho_z" in message[0] and str(out) in message[0]
     data = json.loads((out / "result.json").read_text())
     assert data["covariance"]["std_translation_m"]["z"] == pytest.approx(0.2)
     assert data["eigen"]["poorly_constrained"] == [0]
-    assert json.loads((out / "run.json").read_text())["poorly_constrained"] is not None
+    run = json.loads((out / "run.json").read_text())
+    assert run["poorly_constrained"] is not None and "poorly_constrained" in [f["kind"] for f in run["findings"]]
     assert "T_cam_lidar" in captured.out  # the summary is printed before the message
 
 
@@ -254,7 +285,7 @@ def test_force_writes_into_an_existing_folder_and_a_clean_result_exits_0(tmp_pat
         report = eigen_report(cov)
         return replace(result, covariance=cov, eigen=report, std_translation_m=report.std[:3],
                        std_rotation_deg=report.std[3:],
-                       warnings=tuple(w for w in result.warnings if w not in (result.eigen.warnings if result.eigen else ())))
+                       findings=tuple(f for f in result.findings if f.kind not in FLAGGING_KINDS))
 
     monkeypatch.setattr(calibrate_module, "calibrate", well_constrained)
     out = tmp_path / "run"
@@ -312,9 +343,16 @@ def test_bad_config_file_names_the_file(tmp_path: Path, capsys) -> None:
     bad.write_text("synthetic:\n  n_framez: 3\n")
     assert main(["--config", str(bad), "--out", str(tmp_path / "o")]) == 3
     assert "n_framez" in capsys.readouterr().err
-    bad.write_text("calibration:\n  max_roundz: 3\n")
+    bad.write_text("calibration:\n  schedule: {max_roundz: 3}\n")
     assert main(["--config", str(bad), "--out", str(tmp_path / "o")]) == 3
     assert "max_roundz" in capsys.readouterr().err
+    bad.write_text("calibration:\n  max_rounds: 3\n")  # a flat field of an earlier version
+    assert main(["--config", str(bad), "--out", str(tmp_path / "o")]) == 3
+    err = capsys.readouterr().err
+    assert "bad.yaml" in err and "calibration.max_rounds is now calibration.schedule.max_rounds" in err
+    bad.write_text("calibration:\n  map: {voxel_size_m: .nan}\n")
+    assert main(["--config", str(bad), "--out", str(tmp_path / "o")]) == 3
+    assert "bad.yaml: calibration.map.voxel_size_m must be a finite number" in capsys.readouterr().err
     bad.write_text("nonsense_section: {}\n")
     assert main(["--config", str(bad), "--out", str(tmp_path / "o")]) == 2
     assert "bad.yaml" in capsys.readouterr().err
@@ -322,13 +360,53 @@ def test_bad_config_file_names_the_file(tmp_path: Path, capsys) -> None:
 
 def test_config_file_sections_reach_the_calibration_config(tmp_path: Path) -> None:
     path = tmp_path / "c.yaml"
-    path.write_text("calibration:\n  max_frames: 4\n  proxy:\n    neighbours: 8\n"
-                    "proxy:\n  voxel_size: 0.2\nrender:\n  footprint_sigma: 3.0\nodometry: {}\n")
-    config = RunConfig().with_config_file(path)
+    path.write_text("calibration:\n  schedule: {max_frames: 4}\n  map:\n    voxel_size_m: 0.2\n"
+                    "  covariance: {method: plain}\nodometry: {}\nsynthetic: {n_frames: 5}\n")
+    config = _config("--config", str(path), "--synthetic", "dynamic")
     cal = config.calibration
-    assert cal.max_frames == 4 and cal.proxy.neighbours == 8 and cal.proxy.voxel_size == 0.2
-    assert cal.proxy.grayscale is True  # the calibration's own proxy default is kept
-    assert cal.render.footprint_sigma == 3.0
-    path.write_text("render:\n  footprint_sigmaa: 3.0\n")
-    with pytest.raises(Exception, match="footprint_sigmaa"):
-        RunConfig().with_config_file(path)
+    assert cal.schedule.max_frames == 4 and cal.map.voxel_size_m == 0.2 and cal.covariance.method == "plain"
+    assert cal.proxy_config().voxel_size == 0.2 and cal.proxy_config().grayscale is True
+    assert config.synthetic.n_frames == 5 and config.synthetic.n_moving_cars == 3  # the preset's own fields kept
+    # the proxy and render sections of earlier versions say where their settings went
+    path.write_text("proxy:\n  voxel_size: 0.2\nrender:\n  footprint_sigma: 3.0\n")
+    with pytest.raises(Exception, match="proxy.voxel_size is now calibration.map.voxel_size_m.*render was removed"):
+        _config("--config", str(path))
+
+
+_REAL_RESULT: dict = {}
+
+
+@pytest.mark.parametrize("kinds, code", [
+    ((), 0),
+    ((FindingKind.EDGE_TERM_OFF, FindingKind.NOT_CONVERGED, FindingKind.NO_COVARIANCE), 0),
+    ((FindingKind.NOT_CONVERGED, FindingKind.UNOBSERVED_DIRECTION), FLAGGED_EXIT_CODE),
+    ((FindingKind.POORLY_CONSTRAINED, FindingKind.UNOBSERVED_DIRECTION), FLAGGED_EXIT_CODE),
+])
+def test_findings_map_to_the_exit_code(kinds, code, tmp_path: Path, monkeypatch, capsys) -> None:
+    real = calibrate_module.calibrate
+
+    def with_findings(sequence, config, T_init, progress=None):
+        if "result" not in _REAL_RESULT:  # one real run on the tiny scene serves every case
+            _REAL_RESULT["result"] = real(sequence, config, T_init, progress)
+        findings = tuple(Finding(k, f"finding {i}: {k.value}", {"i": i}) for i, k in enumerate(kinds))
+        return replace(_REAL_RESULT["result"], findings=findings)
+
+    monkeypatch.setattr(calibrate_module, "calibrate", with_findings)
+    out = tmp_path / "o"
+    assert main(START + ["--out", str(out)]) == code
+    captured = capsys.readouterr()
+    assert FILES <= {p.name for p in out.iterdir()}  # written whatever the findings
+    errors = [line for line in captured.err.splitlines() if line.startswith("lsq-calib: error")]
+    flagging = [f"finding {i}: {k.value}" for i, k in enumerate(kinds) if k in FLAGGING_KINDS]
+    if code:
+        assert len(errors) == 1 and errors[0].startswith(f"lsq-calib: error: {flagging[0]} (results written to {out}")
+        assert ("1 more in result.json" in errors[0]) == (len(flagging) == 2)
+    else:
+        assert not errors
+    for i, k in enumerate(kinds):  # every finding is in the summary's warnings
+        assert f"finding {i}: {k.value}" in captured.out
+    run = json.loads((out / "run.json").read_text())
+    assert [f["kind"] for f in run["findings"]] == [k.value for k in kinds]
+    assert run["poorly_constrained"] == (flagging[0] if flagging else None)
+    result = json.loads((out / "result.json").read_text())
+    assert result["findings"] == run["findings"] and result["warnings"] == [f["message"] for f in run["findings"]]

@@ -1,5 +1,6 @@
-"""The evaluation harness on the tiny synthetic scene: files, row counts, tables equal to the
-statistics of the per-run CSV, shared seeded starts, failed runs, exit codes of the command line."""
+"""The evaluation harness (the lsq_calib.eval package) on the tiny synthetic scene: files, row
+counts, tables equal to the statistics of the per-run CSV, shared seeded starts, failed runs, exit
+codes of the command line."""
 from __future__ import annotations
 
 import csv
@@ -12,20 +13,22 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import tiny_calibration_config
+
+import lsq_calib.odometry as odometry_module
 from lsq_calib import eval as E
-from lsq_calib.calibrate import CalibrationConfig
-from lsq_calib.config_file import apply_overrides, read_config_file
+from lsq_calib.config import CalibrationConfig
+from lsq_calib.config_file import apply_overrides, merge_config_file, read_config_file
 from lsq_calib.datasets.synthetic import PRESETS, load_synthetic
 from lsq_calib.errors import ConfigError, DegenerateError
+from lsq_calib.eval import runner
 from lsq_calib.geometry import se3_exp, se3_inverse
 from lsq_calib.metrics import axis_aligned_extrinsic, calibration_error, sample_initial_extrinsics
 
 TINY = Path(__file__).resolve().parents[1] / "data" / "tiny_synthetic.yaml"
 SECTIONS = read_config_file(TINY)
 # one pyramid level: at scale 0.5 of the 310 x 94 tiny images too few Gaussians carry texture
-FAST_FIELDS = dict(pyramid_scales=(1.0,), max_rounds=1, geometry_iterations=1, appearance_iterations=5,
-                   max_frames=3, consistency_min_views=2, reprojection=False)
-FAST = CalibrationConfig(**FAST_FIELDS, proxy=apply_overrides(CalibrationConfig().proxy, SECTIONS["proxy"], "proxy"))
+FAST = tiny_calibration_config()
 ABLATIONS = ("full", "no-dense-depth")
 
 
@@ -77,7 +80,7 @@ def test_files_row_counts_and_progress(evaluated) -> None:
         ("components", "all", "all", "no-dense-depth"),
     ]
     effective = json.loads((out / "eval_config.json").read_text())
-    assert effective["calibration"]["max_frames"] == 3 and effective["ablations"] == list(ABLATIONS)
+    assert effective["calibration"]["schedule"]["max_frames"] == 3 and effective["ablations"] == list(ABLATIONS)
 
 
 def test_starts_are_exact_seeded_and_shared_by_the_ablations(evaluated) -> None:
@@ -144,7 +147,8 @@ def test_tables_are_the_statistics_of_the_per_run_csv(evaluated) -> None:
     assert "E_r <= 0.5 deg and E_t <= 0.1 m" in markdown
     components = [r for r in read_csv(config.out / "summary.csv") if r["table"] == "components"]
     assert [(r["dense_depth"], r["gradient_decoupling"]) for r in components] == [("1", "1"), ("0", "1")]
-    assert "| no-dense-depth | x |  | n/a |" in markdown
+    assert "| no-dense-depth | x |  | n/a | x | consistency |" in markdown
+    assert "| Ablation | GD | DDA | VSM | Edges | Photometric | Runs |" in markdown
 
 
 def test_within_two_sigma_uses_the_covariance_tangent_convention() -> None:
@@ -157,7 +161,7 @@ def test_within_two_sigma_uses_the_covariance_tangent_convention() -> None:
 
 
 def test_a_failing_run_is_recorded_not_fatal(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    real = E.calibrate
+    real = runner.calibrate
     calls = []
 
     def flaky(*args, **kwargs):
@@ -166,7 +170,7 @@ def test_a_failing_run_is_recorded_not_fatal(tmp_path: Path, monkeypatch: pytest
             raise DegenerateError("fewer than 100 LiDAR points project into the images")
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(E, "calibrate", flaky)
+    monkeypatch.setattr(runner, "calibrate", flaky)
     config = tiny_config(tmp_path / "out", axis_aligned=False, ablations=("full",))
     records = E.run_eval(config)
     assert [r.status for r in records] == ["failed", "ok"]
@@ -189,7 +193,7 @@ def test_failed_odometry_fails_the_runs_of_its_dataset_only(tmp_path: Path, monk
     def broken(*args, **kwargs):
         raise DegenerateError("too few points after the range filter")
 
-    monkeypatch.setattr(E, "cached_lidar_poses", broken)
+    monkeypatch.setattr(odometry_module, "cached_lidar_poses", broken)
     config = tiny_config(tmp_path / "out", n_starts=1, axis_aligned=True, ablations=("full",), poses="odometry")
     records = E.run_eval(config)
     assert [r.status for r in records] == ["failed", "failed"]
@@ -198,14 +202,8 @@ def test_failed_odometry_fails_the_runs_of_its_dataset_only(tmp_path: Path, monk
 
 
 def test_main_with_config_file_prints_table_and_refuses_existing_folder(tmp_path: Path, capsys) -> None:
-    import yaml
-
-    cfg = tmp_path / "fast.yaml"
-    calibration = {k: list(v) if isinstance(v, tuple) else v for k, v in FAST_FIELDS.items()}
-    cfg.write_text(yaml.safe_dump({"calibration": calibration, "synthetic": SECTIONS["synthetic"],
-                                   "proxy": SECTIONS["proxy"]}))
     out = tmp_path / "out"
-    argv = ["--config", str(cfg), "--starts", "1", "--no-axis-aligned", "--perturb", "1,0.1", "--out", str(out)]
+    argv = ["--config", str(TINY), "--starts", "1", "--no-axis-aligned", "--perturb", "1,0.1", "--out", str(out)]
     assert E.main(argv) == 0, capsys.readouterr().err
     captured = capsys.readouterr()
     assert "## Calibration accuracy (ablation: full)" in captured.out
@@ -213,7 +211,9 @@ def test_main_with_config_file_prints_table_and_refuses_existing_folder(tmp_path
     assert "[1/1] synthetic:default | full | 1 deg / 0.1 m #1: E_r" in captured.err
     (row,) = read_csv(out / "results.csv")
     assert np.isclose(float(row["E_r_init_deg"]), 1.0) and np.isclose(float(row["E_t_init_m"]), 0.1)
-    assert json.loads((out / "eval_config.json").read_text())["calibration"]["pyramid_scales"] == [1.0]
+    effective = json.loads((out / "eval_config.json").read_text())
+    assert effective["calibration"]["schedule"]["pyramid_scales"] == [1.0]
+    assert effective["calibration"]["map"]["voxel_size_m"] == 0.3 and ["n_frames", 3] in effective["synthetic_overrides"]
     assert E.main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not empty" in err[0] and err[0].startswith("lsq-calib eval: error:")
@@ -227,6 +227,7 @@ def test_main_with_config_file_prints_table_and_refuses_existing_folder(tmp_path
     (["--dataset", "kitti:00", "--root", "/no/such/kitti"], 2),
     (["--perturb", "2"], 3),
     (["--ablation", "magic"], 3),
+    (["--ablation", "no-reprojection"], 3),
     (["--success", "0,0.1"], 3),
     (["--config", "/no/such/config.yaml"], 2),
 ])
@@ -260,23 +261,44 @@ def test_config_validation_and_dataset_specs() -> None:
     spec = E.parse_dataset_spec("kitti:/data/odometry/sequences/07")
     assert (spec.root, spec.seq, spec.label) == (Path("/data/odometry"), "07", "kitti:odometry/07")
     assert E.parse_dataset_spec("kitti:5", Path("/r")).root == Path("/r")
-    assert E.EvalConfig().ablation_config("base") == replace(CalibrationConfig(), gradient_decoupling=False,
-                                                             dense_depth=False)
+    base = CalibrationConfig()
+    assert E.EvalConfig().ablation_config("base") == replace(base, schedule=replace(base.schedule, decoupled=False),
+                                                             depth=replace(base.depth, dense=False))
 
 
 def test_config_file_sections(tmp_path: Path) -> None:
     cfg = tmp_path / "c.yaml"
-    cfg.write_text("calibration:\n  max_frames: 4\n  proxy:\n    voxel_size: 0.5\nodometry:\n  window_size: 4\n")
-    config = E.EvalConfig().with_config_file(cfg)
-    assert (config.calibration.max_frames, config.calibration.proxy.voxel_size, config.odometry.window_size) == (4, 0.5, 4)
-    cfg.write_text("calibration:\n  max_frame: 4\n")
+    cfg.write_text("calibration:\n  schedule: {max_frames: 4}\n  map:\n    voxel_size_m: 0.5\n"
+                   "odometry:\n  window_size: 4\n")
+    config = merge_config_file(E.EvalConfig(), cfg)
+    cal = config.calibration
+    assert (cal.schedule.max_frames, cal.map.voxel_size_m, config.odometry.window_size) == (4, 0.5, 4)
+    cfg.write_text("calibration:\n  schedule: {max_frame: 4}\n")
     with pytest.raises(ConfigError, match="max_frame"):
-        E.EvalConfig().with_config_file(cfg)
+        merge_config_file(E.EvalConfig(), cfg)
+    cfg.write_text("calibration:\n  max_frames: 4\n")  # a flat field of an earlier version
+    with pytest.raises(ConfigError, match="calibration.max_frames is now calibration.schedule.max_frames"):
+        merge_config_file(E.EvalConfig(), cfg)
 
 
 @pytest.mark.kitti
 def test_kitti_sequence_folder_spec_opens_the_real_sample(kitti_sample: Path) -> None:
     spec = E.parse_dataset_spec(f"kitti:{kitti_sample / 'sequences' / '00'}")
-    seq = E.open_eval_dataset(spec, E.EvalConfig(datasets=(spec.text,), frames="0:3"))
+    seq = E.open_spec(spec, E.EvalConfig(datasets=(spec.text,), frames="0:3"))
     assert len(seq) == 3 and seq.T_cam_lidar_gt is not None and not seq.has_poses
     assert spec.label == f"kitti:{kitti_sample.name}/00"
+
+
+def test_the_package_has_one_module_per_job_and_short_functions() -> None:
+    import ast
+
+    package = Path(E.__file__).parent
+    assert {p.name for p in package.glob("*.py")} >= {"__init__.py", "__main__.py", "specs.py", "records.py",
+                                                      "runner.py", "tables.py", "cli.py"}
+    for path in package.glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                assert node.end_lineno - node.lineno + 1 <= 80, f"{path.name}: {node.name}"
+    # the public names the benchmarks and the tests use
+    for name in ("EvalConfig", "RunRecord", "fmt", "run_eval", "summarise", "main", "ABLATIONS", "parse_dataset_spec"):
+        assert hasattr(E, name), name

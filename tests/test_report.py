@@ -8,8 +8,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from lsq_calib.calibrate import CalibrationConfig, CalibrationResult, StageRecord
+from lsq_calib.calibrate import CalibrationResult, StageRecord
+from lsq_calib.config import CalibrationConfig
 from lsq_calib.covariance import eigen_report
+from lsq_calib.errors import ConfigError
+from lsq_calib.findings import Finding, FindingKind
 from lsq_calib.geometry import se3_exp, se3_inverse
 from lsq_calib.metrics import axis_aligned_extrinsic, calibration_error
 from lsq_calib.report import (
@@ -103,7 +106,7 @@ def test_ros2_args_publish_the_child_pose_in_the_parent(rng: np.random.Generator
     command = ros2_static_transform_command(T_lidar_cam, "lidar", "camera")
     words = shlex.split(command)
     assert words[:4] == ["ros2", "run", "tf2_ros", "static_transform_publisher"] and words[4:] == args
-    with pytest.raises(Exception):
+    with pytest.raises(ConfigError, match="distinct"):
         ros2_static_transform_args(T_lidar_cam, "lidar", "lidar")
 
 
@@ -119,10 +122,13 @@ def _fake_result(covariance: np.ndarray, with_gt: bool) -> CalibrationResult:
         T_cam_lidar=T_est, T_lidar_cam=se3_inverse(T_est), covariance=covariance,
         std_translation_m=std[:3], std_rotation_deg=std[3:], eigen=report, geometric_support=None,
         covariance_method="sandwich" if finite else "none", stages=(stage,), converged=True,
-        active_terms=("sparse_depth", "photometric"), T_cam_lidar_init=T_init, pose_source="poses.txt",
+        active_terms=("sparse_depth", "photo_consistency"), T_cam_lidar_init=T_init, pose_source="poses.txt",
         error=calibration_error(T_est, T_gt) if with_gt else None,
         error_init=calibration_error(T_init, T_gt) if with_gt else None,
-        warnings=() if finite else ("no covariance: undetermined",), timings_s={"optimisation": 1.5},
+        findings=() if finite else (Finding(FindingKind.NO_COVARIANCE, "no covariance: undetermined",
+                                            {"reason": "undetermined", "sizes": np.array([2, 3])}),),
+        decisions={"contour_window_px": 3, "edge_term": True, "pyramid_scales": [0.25, 0.5, 1.0]},
+        timings_s={"optimisation": 1.5},
         n_gaussians=1234, config=CalibrationConfig(), proxy=None,  # type: ignore[arg-type]
     )
 
@@ -149,7 +155,9 @@ def test_result_dict_is_valid_json_with_both_directions() -> None:
     assert errors["init"]["E_r_deg"] == pytest.approx(np.degrees(0.03))
     assert errors["final"]["E_t_m"] == pytest.approx(np.hypot(0.003, 0.002))
     assert data["stages"][0]["cost_history"] == [10.0, 7.0, 5.0]
-    assert data["config"]["proxy"]["grayscale"] is True and data["config"]["pyramid_scales"] == [0.25, 0.5, 1.0]
+    assert data["config"]["schedule"]["pyramid_scales"] == [0.25, 0.5, 1.0] and data["config"]["map"]["voxel_size_m"] == 0.1
+    assert data["decisions"] == {"contour_window_px": 3, "edge_term": True, "pyramid_scales": [0.25, 0.5, 1.0]}
+    assert data["findings"] == [] and data["warnings"] == []
     assert data["run"]["frame_ids"] == [0, 1, 2] and data["pose_source"] == "poses.txt"
     assert data["kitti_calib_line"].startswith("Tr: ")
     assert "--frame-id lidar --child-frame-id camera" in data["ros2_static_transform"]
@@ -164,6 +172,8 @@ def test_nan_covariance_serialises_as_null() -> None:
     assert data["covariance"]["std_translation_m"]["x"] is None
     assert data["eigen"] is None and data["errors_vs_ground_truth"] is None
     assert data["warnings"] == ["no covariance: undetermined"]
+    assert data["findings"] == [{"kind": "no_covariance", "message": "no covariance: undetermined",
+                                 "data": {"reason": "undetermined", "sizes": [2, 3]}}]
 
 
 def test_to_jsonable_types() -> None:

@@ -1,0 +1,184 @@
+"""The application layer shared by ``lsq-calib`` and ``lsq-calib eval``.
+
+What both command lines and both drivers (:mod:`lsq_calib.pipeline`, :mod:`lsq_calib.eval`) do
+the same way: open a dataset (:func:`open_sequence`), create a result folder
+(:func:`prepare_out_dir`) and write JSON into it (:func:`write_json`), set up the log for a
+command (:func:`command_logging`) and format ``--help`` (:class:`HelpFormatter`,
+:class:`ArgumentParser`). The config file and the ablations have their own modules
+(:mod:`lsq_calib.config_file`, :mod:`lsq_calib.ablations`).
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import sys
+import warnings
+from collections.abc import Iterator
+from datetime import datetime
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from .errors import ConfigError, InputError
+
+if TYPE_CHECKING:
+    from .datasets.base import Sequence
+    from .datasets.synthetic import SyntheticConfig
+    from .odometry import OdometryConfig, OdometryResult
+
+#: the format of log lines on the terminal
+LOG_FORMAT = "%(levelname)s %(name)s: %(message)s"
+
+#: dataset kinds the command lines accept
+DATASET_KINDS = ("synthetic", "kitti", "kitti-raw", "folder")
+
+#: ``pose_source`` of a sequence whose LiDAR poses come from :mod:`lsq_calib.odometry`
+ODOMETRY_POSE_SOURCE = "lidar odometry (scan-to-map point-to-plane ICP)"
+
+
+# ------------------------------------------------------------------------------ command lines
+class HelpFormatter(argparse.HelpFormatter):
+    """Adds ``(default: X)`` to an option's help where the default says something (not None,
+    False or a counter's 0) and the help text does not already name it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        quiet = (action.default is None or action.default is False or action.default == argparse.SUPPRESS
+                 or isinstance(action, argparse._CountAction))
+        if "default" in text or quiet or not action.option_strings:
+            return text
+        return text + " (default: %(default)s)"
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """Usage errors are bad options: a one-line message ``"<prog>: error: ..."`` and exit code 3
+    (:class:`~lsq_calib.errors.ConfigError`), as for every other bad option."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.print_usage(sys.stderr)
+        print(f"{self.prog}: error: {message}", file=sys.stderr)
+        raise SystemExit(ConfigError.exit_code)
+
+
+@contextlib.contextmanager
+def command_logging(verbose: int, progress_bars: bool = False) -> Iterator[None]:
+    """The log of one command, for the duration of the ``with`` block.
+
+    Parameters
+    ----------
+    verbose : 0: the library's messages stay quiet (errors only: its findings reach the user
+        through the summary and the result files); 1: INFO; 2 and more: DEBUG.
+    progress_bars : tqdm bars are drawn: log lines go above them, not through them.
+
+    Log lines go to ``sys.stderr`` (as it is when the block starts) in :data:`LOG_FORMAT`. The
+    root logger's handlers and level and the package logger's level are put back afterwards, so
+    in-process callers (tests, notebooks) keep their logging.
+    """
+    # numba falls back from an old TBB to OpenMP and says so on every run: not the user's concern
+    warnings.filterwarnings("ignore", message="The TBB threading layer requires")
+    level = logging.WARNING if verbose <= 0 else logging.INFO if verbose == 1 else logging.DEBUG
+    root, package = logging.getLogger(), logging.getLogger("lsq_calib")
+    saved = (list(root.handlers), root.level, package.level)
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter(LOG_FORMAT))
+    for old in saved[0]:
+        root.removeHandler(old)
+    root.addHandler(handler)
+    root.setLevel(level)
+    package.setLevel(logging.ERROR if verbose <= 0 else level)
+    redirect: contextlib.AbstractContextManager = contextlib.nullcontext()
+    if progress_bars and verbose > 0:
+        from tqdm.contrib.logging import logging_redirect_tqdm
+
+        redirect = logging_redirect_tqdm()
+    try:
+        with redirect:
+            yield
+    finally:
+        root.removeHandler(handler)
+        for old in saved[0]:
+            root.addHandler(old)
+        root.setLevel(saved[1])
+        package.setLevel(saved[2])
+
+
+# ------------------------------------------------------------------------------ data and folders
+def open_sequence(kind: str, *, synthetic: SyntheticConfig | None = None, root: Path | None = None,
+                  seq: str | int | None = None, path: Path | None = None, camera: str = "cam2",
+                  frames: str | None = None, name: str | None = None,
+                  need_ground_truth: bool = False) -> Sequence:
+    """The sequence a command names, frame selection applied, with at least 2 frames.
+
+    Parameters
+    ----------
+    kind : ``"synthetic"`` (the built-in scene of ``synthetic``, the default preset when
+        ``None``) or a kind of :mod:`lsq_calib.datasets.registry`.
+    root, seq, path, camera : as :func:`lsq_calib.datasets.registry.open_dataset` takes them.
+    frames : frame selection ``"start:stop:step"`` (``None``: all).
+    name : how messages name the dataset (default: the sequence's name).
+    need_ground_truth : the sequence must have a ground-truth extrinsic (the evaluation
+        measures errors against it).
+
+    Raises
+    ------
+    ConfigError : unknown kind, bad frame selection, fewer than 2 frames, or no ground truth
+        where one is needed.
+    InputError : from the adaptor, naming the file or folder.
+    """
+    if kind == "synthetic":
+        from .datasets.synthetic import PRESETS, load_synthetic
+
+        sequence = load_synthetic(PRESETS["default"] if synthetic is None else synthetic, frames=frames)
+    else:
+        from .datasets.registry import open_dataset
+
+        sequence = open_dataset(kind, root=root, seq=seq, camera=camera, frames=frames, path=path)
+    label = name or sequence.name
+    if need_ground_truth and sequence.T_cam_lidar_gt is None:
+        raise ConfigError(f"{label} ({sequence.name}) has no ground-truth extrinsic: "
+                          "the evaluation measures errors against one")
+    if len(sequence) < 2:
+        raise ConfigError(f"{label}: calibration needs at least 2 frames, the selection has {len(sequence)}")
+    return sequence
+
+
+def with_odometry_poses(sequence: Sequence, cache: Path, config: OdometryConfig,
+                        progress: Any = None) -> tuple[Sequence, OdometryResult]:
+    """``sequence`` with LiDAR poses from :func:`lsq_calib.odometry.cached_lidar_poses` (cached in
+    ``cache``: reused when it matches the scans and ``config``), and the odometry result.
+
+    ``progress`` is called with ``(frames done, frames)``. Raises what the odometry raises
+    (:class:`~lsq_calib.errors.DegenerateError`, ...).
+    """
+    from . import odometry
+
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    odo = odometry.cached_lidar_poses(sequence, cache, config, progress)
+    return sequence.with_poses(odo.T_world_lidar, ODOMETRY_POSE_SOURCE), odo
+
+
+def prepare_out_dir(out: Path | None, prefix: str, force: bool) -> Path:
+    """Create the result folder (``None``: ``outputs/<prefix>-<time>``); refuse an existing
+    non-empty one unless ``force`` (:class:`InputError`)."""
+    if out is None:
+        out = Path("outputs") / f"{prefix}-{datetime.now():%Y%m%d-%H%M%S}"
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError(out, "result path exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not force:
+        raise InputError(out, "result folder exists and is not empty; choose another --out or pass --force")
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def write_json(path: Path, data: Any) -> Path:
+    """Write ``data`` as indented JSON (NaN and infinities as ``null``); returns the path."""
+    from .report import to_jsonable
+
+    path.write_text(json.dumps(to_jsonable(data), indent=2, allow_nan=False) + "\n")
+    return path
