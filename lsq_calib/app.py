@@ -31,7 +31,7 @@ if TYPE_CHECKING:
 LOG_FORMAT = "%(levelname)s %(name)s: %(message)s"
 
 #: dataset kinds the command lines accept
-DATASET_KINDS = ("synthetic", "kitti", "kitti-raw", "folder")
+DATASET_KINDS = ("synthetic", "kitti", "kitti-raw", "kitti360", "folder")
 
 #: ``pose_source`` of a sequence whose LiDAR poses come from :mod:`lsq_calib.odometry`
 ODOMETRY_POSE_SOURCE = "lidar odometry (scan-to-map point-to-plane ICP)"
@@ -110,7 +110,7 @@ def command_logging(verbose: int, progress_bars: bool = False) -> Iterator[None]
 # ------------------------------------------------------------------------------ data and folders
 def open_sequence(kind: str, *, synthetic: SyntheticConfig | None = None, root: Path | None = None,
                   seq: str | int | None = None, path: Path | None = None, camera: str = "cam2",
-                  frames: str | None = None, name: str | None = None,
+                  frames: str | None = None, name: str | None = None, drive: str | int | None = None,
                   need_ground_truth: bool = False) -> Sequence:
     """The sequence a command names, frame selection applied, with at least 2 frames.
 
@@ -118,7 +118,7 @@ def open_sequence(kind: str, *, synthetic: SyntheticConfig | None = None, root: 
     ----------
     kind : ``"synthetic"`` (the built-in scene of ``synthetic``, the default preset when
         ``None``) or a kind of :mod:`lsq_calib.datasets.registry`.
-    root, seq, path, camera : as :func:`lsq_calib.datasets.registry.open_dataset` takes them.
+    root, seq, path, camera, drive : as :func:`lsq_calib.datasets.registry.open_dataset` takes them.
     frames : frame selection ``"start:stop:step"`` (``None``: all).
     name : how messages name the dataset (default: the sequence's name).
     need_ground_truth : the sequence must have a ground-truth extrinsic (the evaluation
@@ -137,7 +137,7 @@ def open_sequence(kind: str, *, synthetic: SyntheticConfig | None = None, root: 
     else:
         from .datasets.registry import open_dataset
 
-        sequence = open_dataset(kind, root=root, seq=seq, camera=camera, frames=frames, path=path)
+        sequence = open_dataset(kind, root=root, seq=seq, camera=camera, frames=frames, path=path, drive=drive)
     label = name or sequence.name
     if need_ground_truth and sequence.T_cam_lidar_gt is None:
         raise ConfigError(f"{label} ({sequence.name}) has no ground-truth extrinsic: "

@@ -49,19 +49,24 @@ def build_parser() -> argparse.ArgumentParser:
         choices=list(DATASET_KINDS),
         default=None,
         help="kind of data: the built-in synthetic scene, KITTI odometry (--root, --seq), "
-        "a KITTI raw drive (--path DRIVE_DIR), or the generic folder format (--path DIR); "
-        "default: synthetic",
+        "a KITTI raw drive (--path DRIVE_DIR), KITTI-360 (--root R [--drive N]), "
+        "or the generic folder format (--path DIR); default: synthetic",
     )
     p.add_argument("--seq", default="0", help="KITTI odometry sequence number (5 or 05)")
     p.add_argument(
         "--root",
         type=Path,
         default=None,
-        help="KITTI odometry root holding sequences/XX (default: $KITTI_ODOMETRY_ROOT)",
+        help="KITTI odometry root holding sequences/XX (default: $KITTI_ODOMETRY_ROOT), or the KITTI-360 root "
+        "holding calibration/, data_2d_raw/, data_3d_raw/",
     )
+    p.add_argument("--drive", default=None,
+                   help="KITTI-360 drive under --root: folder name (2013_05_28_drive_0000_sync) or number (0); "
+                   "may be left out when the root holds one drive")
     p.add_argument("--path", type=Path, default=None, help="folder of a KITTI raw drive or of the generic format")
     p.add_argument("--frames", default=None, help="frame selection start:stop:step, e.g. 0:40:1 (default: all)")
-    p.add_argument("--camera", default="cam2", choices=["cam2", "cam3"], help="KITTI camera to calibrate")
+    p.add_argument("--camera", default=None, choices=["cam0", "cam1", "cam2", "cam3"],
+                   help="camera to calibrate: KITTI cam2 (default) or cam3; KITTI-360 cam0 (default, left) or cam1")
     p.add_argument("--init", default="auto", help=INIT_HELP)
     p.add_argument("--synthetic", default="default", choices=sorted(PRESETS),
                    help="preset of the built-in synthetic scene (with --dataset synthetic)")
@@ -133,7 +138,8 @@ def run_config_from_args(args: argparse.Namespace) -> RunConfig:
         root=args.root,
         path=args.path,
         frames=args.frames,
-        camera=args.camera,
+        camera=args.camera or ("cam0" if args.dataset == "kitti360" else "cam2"),
+        drive=args.drive,
         init=args.init,
         seed=args.seed,
         out=args.out,

@@ -254,7 +254,8 @@ class CalibrationConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        _check("", "seed", _count(self.seed, 0), "an integer >= 0", self.seed)
+        if not _count(self.seed, 0):
+            raise ConfigError(f"calibration.seed must be an integer >= 0, got {self.seed!r}")
 
     def proxy_config(self):  # -> ProxyConfig (imported lazily: proxy imports heavy modules)
         """The proxy's component settings for this configuration."""

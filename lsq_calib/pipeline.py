@@ -45,7 +45,7 @@ class RunConfig:
 
     Attributes
     ----------
-    dataset, seq, root, path, frames, camera : which data (see :func:`lsq_calib.app.open_sequence`).
+    dataset, seq, root, path, frames, camera, drive : which data (see :func:`lsq_calib.app.open_sequence`).
     init : ``--init`` specification (:func:`lsq_calib.initial.resolve_initial_extrinsic`).
     seed : seed of the initial perturbation (the calibration's own seed is ``calibration.seed``).
     out, force : result folder, and whether a non-empty one may be written into.
@@ -68,6 +68,7 @@ class RunConfig:
     path: Path | None = None
     frames: str | None = None
     camera: str = "cam2"
+    drive: str | int | None = None
     init: str = "auto"
     seed: int = 0
     out: Path | None = None
@@ -298,7 +299,7 @@ def run(config: RunConfig, show_progress: bool = False) -> RunSummary:
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     sequence = open_sequence(config.dataset, synthetic=config.synthetic, root=config.root, seq=config.seq,
-                             path=config.path, camera=config.camera, frames=config.frames)
+                             path=config.path, camera=config.camera, frames=config.frames, drive=config.drive)
     out_dir = prepare_out_dir(config.out, config.dataset, config.force)
     timings["load"] = time.perf_counter() - t0
     log.info("dataset %s: %d frames, camera %dx%d", sequence.name, len(sequence), sequence.camera.width, sequence.camera.height)

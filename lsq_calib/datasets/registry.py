@@ -1,7 +1,7 @@
 """Open any dataset by kind: ``open_dataset("kitti", root=..., seq=5)``.
 
 ``DATASETS`` maps a kind to an opener, a callable taking the keyword arguments of
-:func:`open_dataset` (``root, seq, camera, frames, path``) and returning a
+:func:`open_dataset` (``root, seq, camera, frames, path``, and ``drive`` when given) and returning a
 :class:`~lsq_calib.datasets.base.Sequence`. An opener uses the arguments it needs, raises
 :class:`~lsq_calib.errors.ConfigError` when one it needs is missing, and ignores the rest.
 A new kind is one line::
@@ -13,18 +13,23 @@ Kinds here:
 * ``"kitti"``: KITTI odometry; ``root`` (default: ``$KITTI_ODOMETRY_ROOT``), ``seq``, ``camera``.
 * ``"kitti-raw"``: KITTI raw synced drive; ``path`` = the drive folder, ``root`` = optional
   calibration folder (default: the drive folder or its parent), ``camera``.
+* ``"kitti360"``: KITTI-360 in its own layout; ``root`` (holds ``calibration/``, ``data_2d_raw/``,
+  ``data_3d_raw/``), ``drive`` (folder name or number; optional when the root holds one drive),
+  ``camera`` (``cam0`` or ``cam1``).
 * ``"folder"``: the generic folder format of :mod:`lsq_calib.datasets.folder`; ``path``.
 * ``"synthetic"``: the built-in synthetic scene (default preset), built once and cached.
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from ..errors import ConfigError
 from .base import Sequence, parse_frame_selection
 from .folder import load_folder
 from .kitti import kitti_root_from_env, load_kitti_odometry
+from .kitti360 import load_kitti360
 from .kitti_raw import load_kitti_raw
 
 DatasetOpener = Callable[..., Sequence]
@@ -40,6 +45,13 @@ def _open_kitti_raw(*, root: str | Path | None, path: str | Path | None, camera:
     if path is None:
         raise ConfigError("dataset 'kitti-raw' needs path: the ..._drive_NNNN_sync folder")
     return load_kitti_raw(path, calib_dir=root, camera=camera, frames=frames)
+
+
+def _open_kitti360(*, root: str | Path | None, drive: int | str | None = None, camera: str, frames: Any,
+                   **_: Any) -> Sequence:
+    if root is None:
+        raise ConfigError("dataset 'kitti360' needs root: the folder holding calibration/, data_2d_raw/ and data_3d_raw/")
+    return load_kitti360(root, drive, camera=camera, frames=frames)
 
 
 def _open_folder(*, path: str | Path | None, frames: Any, **_: Any) -> Sequence:
@@ -58,6 +70,7 @@ DATASETS: dict[str, DatasetOpener] = {
     "synthetic": _open_synthetic,
     "kitti": _open_kitti,
     "kitti-raw": _open_kitti_raw,
+    "kitti360": _open_kitti360,
     "folder": _open_folder,
 }
 
@@ -70,6 +83,7 @@ def open_dataset(
     camera: str = "cam2",
     frames: slice | str | None = None,
     path: str | Path | None = None,
+    drive: int | str | None = None,
 ) -> Sequence:
     """Open a dataset of a registered ``kind`` (see ``DATASETS``).
 
@@ -85,4 +99,5 @@ def open_dataset(
         raise ConfigError(f"unknown dataset kind '{kind}': choose one of {', '.join(sorted(DATASETS))}")
     if isinstance(frames, str):
         frames = parse_frame_selection(frames)  # ConfigError when malformed
-    return opener(root=root, seq=seq, camera=camera, frames=frames, path=path)
+    extra = {} if drive is None else {"drive": drive}  # only the kinds with drives take one
+    return opener(root=root, seq=seq, camera=camera, frames=frames, path=path, **extra)
