@@ -16,11 +16,13 @@ import numpy as np
 import pytest
 
 from lsq_calib.calibrate import CalibrationConfig, calibrate
+from lsq_calib.config import ScheduleConfig
 from lsq_calib.datasets.synthetic import PRESETS, load_synthetic
+from lsq_calib.findings import FindingKind
 from lsq_calib.geometry import se3_inverse, se3_log
 from lsq_calib.metrics import perturb_extrinsic, sample_initial_extrinsics
 
-SHORT = replace(CalibrationConfig(), pyramid_scales=(1.0,), max_rounds=1, appearance_iterations=15, max_frames=10)
+SHORT = CalibrationConfig(schedule=ScheduleConfig(pyramid_scales=(1.0,), max_rounds=1, image_iterations=15, max_frames=10))
 N_RUNS = 20
 
 
@@ -30,11 +32,11 @@ NOISE = dict(pixel_noise_sigma=2.0, lidar_range_noise_m=0.02)
 
 @pytest.fixture(scope="module")
 def default_runs(tmp_path_factory):
-    """(errors (N, 6), sigmas (N, 6), warnings per run) of N seeded starts, each on its own noise
+    """(errors (N, 6), sigmas (N, 6), findings per run) of N seeded starts, each on its own noise
     draw (pixel and LiDAR range noise, ``noise_seed``) of the default scene. The draws (45 MB
     each) are rendered into a temporary folder and removed after their run, not cached."""
     truth = load_synthetic().T_cam_lidar_gt
-    errors, sigmas, warnings = [], [], []
+    errors, sigmas, findings = [], [], []
     for k, T0 in enumerate(sample_initial_extrinsics(truth, 0.5, 0.05, N_RUNS, seed=123)):
         draw = tmp_path_factory.mktemp(f"noise_draw_{k}")
         seq = load_synthetic(replace(PRESETS["default"], noise_seed=k + 1, **NOISE), cache_dir=draw)
@@ -42,8 +44,8 @@ def default_runs(tmp_path_factory):
         shutil.rmtree(draw)
         errors.append(se3_log(seq.T_cam_lidar_gt @ se3_inverse(res.T_cam_lidar)))
         sigmas.append(np.sqrt(np.diag(res.covariance)))
-        warnings.append(res.warnings)
-    return np.array(errors), np.array(sigmas), warnings
+        findings.append(res.findings)
+    return np.array(errors), np.array(sigmas), findings
 
 
 @pytest.mark.slow
@@ -66,8 +68,9 @@ def test_true_error_lies_within_two_sigma_in_most_runs(default_runs):
 
 @pytest.mark.slow
 def test_street_scene_flags_no_direction(default_runs):
-    _, _, warnings = default_runs
-    assert not any("poorly constrained" in w for run in warnings for w in run)
+    _, _, findings = default_runs
+    flagging = {FindingKind.UNOBSERVED_DIRECTION, FindingKind.POORLY_CONSTRAINED}
+    assert not any(f.kind in flagging for run in findings for f in run), [f.message for run in findings for f in run]
 
 
 @pytest.mark.slow
@@ -82,7 +85,8 @@ def test_straight_flat_scene_flags_a_poorly_constrained_direction():
     res = calibrate(seq, SHORT, T0)
     support = res.geometric_support
     assert support is not None and len(support.unobserved) >= 1
-    assert any("poorly constrained direction" in w and "scene geometry" in w for w in res.warnings)
+    unobserved = [f for f in res.findings if f.kind == FindingKind.UNOBSERVED_DIRECTION]
+    assert len(unobserved) == len(support.unobserved) and "scene geometry" in unobserved[0].message
     flagged = support.directions[:, list(support.unobserved)]
     # translations within the road plane (camera x across, z along): no rotation, no height
     assert np.abs(flagged[[0, 2]]).max(axis=0).min() > 0.9
