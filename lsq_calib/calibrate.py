@@ -13,8 +13,9 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
-from typing import Any, Callable
+from typing import Any, Literal, Protocol, cast
 
 import cv2
 import numpy as np
@@ -65,7 +66,6 @@ from .schedule import (
     Level,
     Stage,
     build_schedule,
-    image_stage_options,
 )
 from .solver import ParameterBlock, SolveResult, SolverOptions, Term, solve
 
@@ -273,8 +273,11 @@ def depth_terms(level: LevelData, proxy: GaussianProxy, T_cam_lidar: np.ndarray,
         # the block's weights are sqrt(M W / sum(M W)); times sqrt(#samples) keeps the term's
         # scale comparable with the sparse term's (a mean over pixels, as in the paper)
         n_dense = sum(len(s.pixels) for s in dense)
-        terms.append(Term(block, weight=lambda v, b=block: w * np.sqrt(n_dense) * b.weights(v),
-                          loss=robust.loss, f_scale=robust.f_scale, name=DENSE_DEPTH))
+
+        def dense_weight(v: Mapping[str, np.ndarray], b: DenseDepthResidual = block) -> np.ndarray:
+            return w * np.sqrt(n_dense) * b.weights(v)
+
+        terms.append(Term(block, weight=dense_weight, loss=robust.loss, f_scale=robust.f_scale, name=DENSE_DEPTH))
     return terms
 
 
@@ -298,13 +301,13 @@ def level_terms(level: LevelData, proxy: GaussianProxy, config: CalibrationConfi
             frames.append(EdgeFrame(t, points, distance_field(image_edges, max_px, smooth_sigma=widen),
                                     level.T_world_lidar[t]))
     if frames:
-        block = EdgeAlignmentResidual(level.data.camera, frames, max_px, group_cell_m=config.covariance.cell_m)
-        terms[EDGE_ALIGNMENT] = Term(block, weight=np.sqrt(img.weight_edge) / (img.sigma_edge_px * widen),
+        edge_block = EdgeAlignmentResidual(level.data.camera, frames, max_px, group_cell_m=config.covariance.cell_m)
+        terms[EDGE_ALIGNMENT] = Term(edge_block, weight=np.sqrt(img.weight_edge) / (img.sigma_edge_px * widen),
                                      loss=robust.loss, f_scale=robust.f_scale, name=EDGE_ALIGNMENT)
     if config.experimental.rendered_photometric:
-        block = PhotometricResidual(proxy, level.camera, level.T_world_lidar, level.photometric_samples(rng),
-                                    RenderConfig())
-        terms[PHOTOMETRIC] = Term(block, weight=1.0 / img.sigma_intensity, loss=robust.loss,
+        photo_block = PhotometricResidual(proxy, level.camera, level.T_world_lidar, level.photometric_samples(rng),
+                                          RenderConfig())
+        terms[PHOTOMETRIC] = Term(photo_block, weight=1.0 / img.sigma_intensity, loss=robust.loss,
                                   f_scale=robust.f_scale, name=PHOTOMETRIC)
     return terms
 
@@ -581,7 +584,8 @@ def _uncertainty(state: RunState, config: CalibrationConfig) -> Uncertainty:
         result = solve(terms, state.blocks, [EXTRINSIC, "colors", "exposure"],
                        SolverOptions(max_iterations=0, keep_jacobian=True))
     try:
-        cov = block_covariance(result, EXTRINSIC, method=config.covariance.method, variance="mad",
+        method = cast(Literal["plain", "sandwich"], config.covariance.method)  # checked by CovarianceConfig
+        cov = block_covariance(result, EXTRINSIC, method=method, variance="mad",
                                group_ids=_covariance_groups(terms, result), linear_solver="auto")
     except DegenerateError as exc:
         # e.g. fewer image samples than observed colours: the extrinsic's marginal is undefined
@@ -621,6 +625,12 @@ def _geometric_support(terms: list[Term], result: SolveResult, covariance: np.nd
     return support
 
 
+class _GroupedBlock(Protocol):
+    """A residual block that labels its rows with independent groups (every block of the image terms)."""
+
+    def sample_groups(self, tile_px: int) -> np.ndarray: ...
+
+
 def _covariance_groups(terms: list[Term], result: SolveResult) -> np.ndarray:
     """Independent groups of the residual rows for the sandwich, each term's own
     ``sample_groups``: world cells for photo-consistency and edge alignment, (frame, image tile)
@@ -628,7 +638,7 @@ def _covariance_groups(terms: list[Term], result: SolveResult) -> np.ndarray:
     groups = np.zeros(result.residuals.size, dtype=np.int64)
     offset = 0
     for term in terms:
-        ids = term.block.sample_groups(RENDERED_TILE_PX)
+        ids = cast(_GroupedBlock, term.block).sample_groups(RENDERED_TILE_PX)
         groups[result.term_slices[term.name]] = ids + offset
         offset += int(ids.max()) + 1 if len(ids) else 0
     return groups

@@ -35,20 +35,20 @@ class Camera:
 
     # ----------------------------------------------------------------- construction
     @classmethod
-    def from_K(cls, K: np.ndarray, width: int, height: int, distortion=None) -> "Camera":
+    def from_K(cls, K: np.ndarray, width: int, height: int, distortion=None) -> Camera:
         """From a 3x3 intrinsic matrix."""
         K = np.asarray(K, dtype=float)
-        dist = tuple(float(d) for d in (distortion if distortion is not None else np.zeros(5)))
-        dist = (dist + (0.0,) * 5)[:5]
+        d = [float(x) for x in (distortion if distortion is not None else np.zeros(5))] + [0.0] * 5
+        dist = (d[0], d[1], d[2], d[3], d[4])
         return cls(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(width), int(height), dist)
 
     @classmethod
-    def from_kitti_P(cls, P: np.ndarray, width: int, height: int) -> "Camera":
+    def from_kitti_P(cls, P: np.ndarray, width: int, height: int) -> Camera:
         """From a KITTI rectified 3x4 projection ``P = K [I | t]`` (rectified: no distortion)."""
         return cls.from_K(np.asarray(P, dtype=float).reshape(3, 4)[:, :3], width, height)
 
     @classmethod
-    def from_file(cls, path: str | Path) -> "Camera":
+    def from_file(cls, path: str | Path) -> Camera:
         """From a JSON or YAML intrinsics file.
 
         Keys: ``width``, ``height`` and either ``K`` (3x3, nested or flat) or ``fx, fy, cx, cy``;
@@ -109,7 +109,7 @@ class Camera:
         """Image shape ``(height, width)`` as numpy orders it."""
         return (self.height, self.width)
 
-    def scaled(self, factor: float) -> "Camera":
+    def scaled(self, factor: float) -> Camera:
         """The same camera at ``factor`` times the resolution (image pyramids).
 
         Pixel centres stay consistent: ``c' = (c + 0.5) * factor - 0.5``.

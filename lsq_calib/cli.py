@@ -112,6 +112,10 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "eval":
         return _run_eval(argv[1:])
+    if argv and argv[0] == "diag":
+        from . import diag
+
+        return diag.main(argv[1:])
     try:
         args = build_parser().parse_args(argv)
     except SystemExit as exc:  # --help, --version (0) and usage errors (3)

@@ -33,7 +33,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, TypeAlias
 
 import numpy as np
 import scipy.linalg
@@ -44,7 +44,7 @@ from lsq_calib.solver import SolveResult, factorize_spd
 
 logger = logging.getLogger(__name__)
 
-Matrix = np.ndarray | sp.sparray | sp.spmatrix
+Matrix: TypeAlias = np.ndarray | sp.sparray | sp.spmatrix
 
 POSE_NAMES: tuple[str, ...] = ("rho_x", "rho_y", "rho_z", "phi_x", "phi_y", "phi_z")
 POSE_UNITS: tuple[str, ...] = ("m", "m", "m", "rad", "rad", "rad")

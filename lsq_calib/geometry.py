@@ -18,6 +18,8 @@ Functions accept a single element or a batch with leading dimensions where noted
 """
 from __future__ import annotations
 
+from typing import Literal, overload
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -181,6 +183,14 @@ def se3_left_jacobian(xi: np.ndarray) -> np.ndarray:
     return out
 
 
+@overload
+def transform_points(T_a_b: np.ndarray, p_b: np.ndarray, with_jacobian: Literal[False] = False) -> np.ndarray: ...
+@overload
+def transform_points(T_a_b: np.ndarray, p_b: np.ndarray, with_jacobian: Literal[True]) -> tuple[np.ndarray, np.ndarray]: ...
+@overload
+def transform_points(
+    T_a_b: np.ndarray, p_b: np.ndarray, with_jacobian: bool
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]: ...
 def transform_points(
     T_a_b: np.ndarray, p_b: np.ndarray, with_jacobian: bool = False
 ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:

@@ -1,7 +1,7 @@
 """Accumulating LiDAR scans into a world-frame map (the geometric foundation of the proxy)."""
 from __future__ import annotations
 
-from typing import Iterable
+from collections.abc import Iterable
 
 import numpy as np
 

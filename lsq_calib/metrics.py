@@ -45,7 +45,8 @@ def calibration_error(T_cam_lidar_est: np.ndarray, T_cam_lidar_gt: np.ndarray) -
     e_r = float(rotation_angle_deg(R_gt.T @ R_est))
     dt = T_est[:3, 3] - T_gt[:3, 3]
     axes = np.degrees(so3_log(R_est @ R_gt.T))
-    return CalibrationError(e_r, float(np.linalg.norm(dt)), tuple(map(float, axes)), tuple(map(float, dt)))
+    return CalibrationError(e_r, float(np.linalg.norm(dt)), (float(axes[0]), float(axes[1]), float(axes[2])),
+                            (float(dt[0]), float(dt[1]), float(dt[2])))
 
 
 def random_unit_vectors(rng: np.random.Generator, n: int) -> np.ndarray:

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 import scipy.linalg
@@ -181,7 +182,7 @@ def photo_consistency_information(block: PhotoConsistencyResidual, values: Mappi
     R_world_gaussian = so3_exp(proxy.rotations[g])
     in_plane = np.argsort(-proxy.log_scales[g], axis=1)[:, :2]
     B = np.take_along_axis(R_world_gaussian, in_plane[:, None, :], axis=2)  # (K, 3, 2)
-    J_mu = jac["means"].tocsr()
+    J_mu = cast(sp.csr_matrix, jac["means"]).tocsr()  # the block's "means" Jacobian is sparse
     d_mu = np.zeros((K, 3))
     d_mu[np.repeat(np.arange(K), np.diff(J_mu.indptr)), J_mu.indices % 3] = J_mu.data
     nuisance = np.column_stack([d_colour, np.einsum("kj,kjl->kl", d_mu, B)])  # colour, slide (2)

@@ -23,9 +23,9 @@ import os
 import tempfile
 import time
 from collections import deque
+from collections.abc import Callable, Iterable, Sized
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable, Sized
 
 import numpy as np
 
@@ -177,7 +177,7 @@ class OdometryResult:
             raise
 
     @classmethod
-    def load(cls, path: str | Path) -> "OdometryResult":
+    def load(cls, path: str | Path) -> OdometryResult:
         """Read a result written by :meth:`save`; :class:`InputError` for anything else."""
         result, _ = _load_npz(Path(path))
         return result

@@ -217,11 +217,13 @@ class ProjectionKernel:
         while off < Gp:
             n = self.CHUNK_LARGE if Gp - off >= self.CHUNK_LARGE else self.CHUNK_SMALL
             # evaluate into numpy memory: casadi's DM conversion of big outputs costs more than the kernel
+            # casadi's generated stubs want an explicit byte size (the binding takes it from the
+            # buffer), and numpy's stubs for Python < 3.12 do not declare the buffer protocol
             buf, evaluate = self._mapped(jacobian, n).buffer()
-            buf.set_arg(0, memoryview(g[off:off + n]))
-            buf.set_arg(1, memoryview(c[:n]))
+            buf.set_arg(0, memoryview(g[off:off + n]))  # type: ignore[call-arg,arg-type]
+            buf.set_arg(1, memoryview(c[:n]))  # type: ignore[call-arg,arg-type]
             for k, out in enumerate(outs):
-                buf.set_res(k, memoryview(out[off:off + n]))
+                buf.set_res(k, memoryview(out[off:off + n]))  # type: ignore[call-arg,arg-type]
             evaluate()
             off += n
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, replace
+from typing import Literal, overload
 
 import numpy as np
 from scipy.ndimage import minimum_filter
@@ -127,7 +128,7 @@ class GaussianProxy:
         """Flat parameter vector (n_params,)."""
         return np.concatenate([self.block(b).ravel() for b in BLOCKS])
 
-    def from_vector(self, x: np.ndarray) -> "GaussianProxy":
+    def from_vector(self, x: np.ndarray) -> GaussianProxy:
         """A new proxy with every block taken from the flat vector ``x`` (n_params,)."""
         x = np.asarray(x, dtype=float)
         if x.shape != (self.n_params,):
@@ -135,7 +136,7 @@ class GaussianProxy:
         sl = self.block_slices()
         return replace(self, **{_FIELDS[b]: x[sl[b]].reshape(self.block(b).shape) for b in BLOCKS})
 
-    def with_params(self, block: str, values: np.ndarray) -> "GaussianProxy":
+    def with_params(self, block: str, values: np.ndarray) -> GaussianProxy:
         """A new proxy with block ``block`` replaced (values flat or in the block's shape); the
         original is unchanged."""
         shape = self.block(block).shape
@@ -144,7 +145,7 @@ class GaussianProxy:
             raise ConfigError(f"block '{block}' needs {int(np.prod(shape))} values, got {values.size}")
         return replace(self, **{_FIELDS[block]: values.reshape(shape).copy()})
 
-    def subset(self, index: np.ndarray) -> "GaussianProxy":
+    def subset(self, index: np.ndarray) -> GaussianProxy:
         """Gaussians ``index`` only (exposures kept)."""
         return replace(self, means=self.means[index], log_scales=self.log_scales[index],
                        rotations=self.rotations[index], opacity_logits=self.opacity_logits[index],
@@ -366,6 +367,15 @@ class ProxyStats:
     n_colored: int
 
 
+@overload
+def build_proxy(sequence: Sequence, T_world_lidar: np.ndarray, T_cam_lidar_init: np.ndarray,
+                config: ProxyConfig = ..., return_stats: Literal[False] = False) -> GaussianProxy: ...
+@overload
+def build_proxy(sequence: Sequence, T_world_lidar: np.ndarray, T_cam_lidar_init: np.ndarray,
+                config: ProxyConfig = ..., *, return_stats: Literal[True]) -> tuple[GaussianProxy, ProxyStats]: ...
+@overload
+def build_proxy(sequence: Sequence, T_world_lidar: np.ndarray, T_cam_lidar_init: np.ndarray,
+                config: ProxyConfig = ..., return_stats: bool = False) -> GaussianProxy | tuple[GaussianProxy, ProxyStats]: ...
 def build_proxy(
     sequence: Sequence,
     T_world_lidar: np.ndarray,

@@ -543,6 +543,7 @@ def _pair_lists(vis: _Visible, camera: Camera, px: np.ndarray | None, py: np.nda
         start, gauss = _grid_lists(row_start, row_gauss, vis.gd, W, H)
         grid_v, grid_u = np.divmod(np.arange(W * H, dtype=np.int64), W)
         return start, gauss, grid_u.astype(float), grid_v.astype(float)
+    assert py is not None  # px and py are given together
     ts = float(config.tile_size)
     x0, y0 = px.min(), py.min()
     ntx = int((px.max() - x0) // ts) + 1

@@ -29,14 +29,14 @@ A callable following scipy's convention is also accepted: ``loss(z) -> (3, m)`` 
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Union
+from typing import TypeAlias
 
 import numpy as np
 
 from lsq_calib.errors import ConfigError
 
-LossFunction = Callable[[np.ndarray], np.ndarray]
-Loss = Union[str, LossFunction]
+LossFunction: TypeAlias = Callable[[np.ndarray], np.ndarray]
+Loss: TypeAlias = str | LossFunction
 
 LOSSES: tuple[str, ...] = ("linear", "huber", "soft_l1", "cauchy", "arctan")
 

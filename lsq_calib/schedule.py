@@ -103,7 +103,7 @@ def _geometry_options(max_iterations: int) -> SolverOptions:
 def round_stages(config: CalibrationConfig, edge_term: bool) -> tuple[Stage, ...]:
     """The stages of one round of a full level."""
     s = config.schedule
-    image_terms = (PHOTOMETRIC,) if config.experimental.rendered_photometric else (PHOTOMETRIC, EXPOSURE_GAUGE)
+    image_terms: tuple[str, ...] = (PHOTOMETRIC,) if config.experimental.rendered_photometric else (PHOTOMETRIC, EXPOSURE_GAUGE)
     if edge_term:
         image_terms += (EDGE_ALIGNMENT,)
     depth_terms = (SPARSE_DEPTH, DENSE_DEPTH) if config.depth.dense else (SPARSE_DEPTH,)

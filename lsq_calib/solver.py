@@ -51,7 +51,7 @@ from collections.abc import Callable, Mapping, Sequence
 from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, field, replace
 from types import MappingProxyType
-from typing import Literal, Protocol, Union, runtime_checkable
+from typing import Literal, Protocol, TypeAlias, TypeGuard, cast, runtime_checkable
 
 import numpy as np
 import scipy.linalg
@@ -65,8 +65,8 @@ from lsq_calib.robust import Loss, check_loss, curvature_weights, evaluate_loss
 
 logger = logging.getLogger(__name__)
 
-Jacobian = Union[np.ndarray, sp.sparray, sp.spmatrix]
-WeightSpec = Union[float, np.ndarray, Callable[[Mapping[str, np.ndarray]], Union[float, np.ndarray]]]
+Jacobian: TypeAlias = np.ndarray | sp.sparray | sp.spmatrix
+WeightSpec: TypeAlias = float | np.ndarray | Callable[[Mapping[str, np.ndarray]], float | np.ndarray]
 
 STATUS_MESSAGES: Mapping[int, str] = MappingProxyType(
     {
@@ -440,7 +440,13 @@ class SolveResult:
 # --------------------------------------------------------------------------------------------
 # Linear algebra
 # --------------------------------------------------------------------------------------------
-SpdSolve = Callable[[np.ndarray], np.ndarray]
+SpdSolve: TypeAlias = Callable[[np.ndarray], np.ndarray]
+SpdMethod: TypeAlias = Literal["auto", "dense", "splu", "cg"]
+
+
+def _issparse(A: object) -> TypeGuard[sp.sparray | sp.spmatrix]:
+    """:func:`scipy.sparse.issparse` as a type guard (scipy's own returns a plain bool)."""
+    return sp.issparse(A)
 
 
 def _block_diagonal_solver(A: sp.csr_array, labels: np.ndarray, n_comp: int) -> SpdSolve:
@@ -479,7 +485,7 @@ def _block_diagonal_solver(A: sp.csr_array, labels: np.ndarray, n_comp: int) -> 
 
 def factorize_spd(
     A: np.ndarray | sp.sparray | sp.spmatrix,
-    method: Literal["auto", "dense", "splu", "cg"] = "auto",
+    method: SpdMethod = "auto",
     *,
     block_diagonal_max: int = 64,
     dense_max_size: int = 500,
@@ -539,7 +545,7 @@ def factorize_spd(
 
 def _dense_solver(A: np.ndarray | sp.sparray | sp.spmatrix) -> tuple[SpdSolve, str]:
     """Dense Cholesky."""
-    dense = A.toarray() if sp.issparse(A) else np.asarray(A, dtype=float)
+    dense = A.toarray() if _issparse(A) else np.asarray(A, dtype=float)
     factor = scipy.linalg.cho_factor(dense, lower=True, check_finite=False)
     return (lambda B: scipy.linalg.cho_solve(factor, B, check_finite=False)), "dense"
 
@@ -602,7 +608,7 @@ def _dense_rows(A: sp.csr_array, block_diagonal_max: int) -> np.ndarray | None:
 
 
 def _arrow_solver(
-    A: sp.csr_array, dense_rows: np.ndarray, method: str, *, block_diagonal_max: int, dense_max_size: int
+    A: sp.csr_array, dense_rows: np.ndarray, method: SpdMethod, *, block_diagonal_max: int, dense_max_size: int
 ) -> tuple[SpdSolve, str]:
     """Solve with dense rows/columns ``d`` eliminated last: ``S = A_dd - A_rd^T A_rr^-1 A_rd``.
 
@@ -627,9 +633,10 @@ def _arrow_solver(
         inv_diag = 1.0 / diag
         X = sp.csr_array(A_dr.multiply(inv_diag[None, :]).T)  # (r, d) sparse A_rr^-1 A_rd
 
-        def solve_rr(B: np.ndarray) -> np.ndarray:
+        def solve_diagonal(B: np.ndarray) -> np.ndarray:
             return B * inv_diag[:, None]
 
+        solve_rr: SpdSolve = solve_diagonal
         inner = "diagonal"
         S = A_dd - (A_dr @ X).toarray()
     else:
@@ -670,8 +677,8 @@ def _add_block(acc: np.ndarray | sp.csr_array | None, new: np.ndarray | sp.csr_a
         return new
     if sp.issparse(acc) and sp.issparse(new):
         return sp.csr_array(acc + new)
-    dense_acc = acc.toarray() if sp.issparse(acc) else acc
-    dense_new = new.toarray() if sp.issparse(new) else new
+    dense_acc = acc.toarray() if _issparse(acc) else acc
+    dense_new = new.toarray() if _issparse(new) else new
     return dense_acc + dense_new
 
 
@@ -830,11 +837,13 @@ class _CompiledProblem:
                 if not finite:
                     raise DivergedError(f"term {tname!r} returned a non-finite Jacobian for block {name!r} at {where}")
                 Jw_k[i] = _scale_rows(J, sw)
+            assert lin.g is not None  # set above: the Jacobians were asked for
             for a, i in enumerate(active_idx):
                 Ji = Jw_k[i]
                 gi = Ji.T @ ew
                 lin.g[self.offsets[i] : self.offsets[i + 1]] += np.asarray(gi).ravel()
                 if self.matrix_free:
+                    assert lin.H_diag is not None
                     lin.H_diag[self.offsets[i] : self.offsets[i + 1]] += _column_sq_norms(Ji)
                     continue
                 for j in active_idx[a:]:
@@ -870,7 +879,7 @@ class _CompiledProblem:
             for b, j in enumerate(idx):
                 blk = self._block(lin, i, j)
                 if blk is not None:
-                    out[offs[a] : offs[a + 1], offs[b] : offs[b + 1]] = blk.toarray() if sp.issparse(blk) else blk
+                    out[offs[a] : offs[a + 1], offs[b] : offs[b + 1]] = blk.toarray() if _issparse(blk) else blk
         return out
 
     def hess_vec(self, lin: _Linearisation, dx: np.ndarray) -> np.ndarray:
@@ -907,7 +916,9 @@ class _StepSolver:
         self.lin = lin
         opt = problem.options
         n = problem.n
+        assert lin.g is not None, "a step needs a linearisation with Jacobians"
         if problem.matrix_free:
+            assert lin.H_diag is not None
             diag = lin.H_diag
         else:
             diag = np.zeros(n)
@@ -933,11 +944,11 @@ class _StepSolver:
             self.s_slice = slice(problem.offsets[s], problem.offsets[s + 1])
             self.o_index = np.concatenate([np.arange(problem.offsets[i], problem.offsets[i + 1]) for i in others])
             Hss = problem._block(lin, s, s)
-            self.H_ss = np.zeros((problem.sizes[s],) * 2) if Hss is None else (Hss.toarray() if sp.issparse(Hss) else Hss)
+            self.H_ss = np.zeros((problem.sizes[s],) * 2) if Hss is None else (Hss.toarray() if _issparse(Hss) else Hss)
             cols = []
             for i in others:
                 blk = problem._block(lin, s, i)
-                cols.append(np.zeros((problem.sizes[s], problem.sizes[i])) if blk is None else (blk.toarray() if sp.issparse(blk) else np.asarray(blk)))
+                cols.append(np.zeros((problem.sizes[s], problem.sizes[i])) if blk is None else (blk.toarray() if _issparse(blk) else np.asarray(blk)))
             self.H_so = np.hstack(cols)
             self.dense = self._use_dense(int(self.o_index.size))
             self.H_oo = problem.assemble_dense(lin, others) if self.dense else problem.assemble(lin, others)
@@ -962,7 +973,7 @@ class _StepSolver:
         opt = self.problem.options
         return factorize_spd(
             A,
-            opt.linear_solver,
+            cast(SpdMethod, opt.linear_solver),  # never "cgnr": a matrix-free step factorises nothing
             block_diagonal_max=opt.block_diagonal_max,
             dense_max_size=opt.dense_max_size,
             cg_rtol=opt.cg_rtol,
@@ -1127,6 +1138,7 @@ def _iterate(problem: _CompiledProblem, opt_blocks: list[ParameterBlock], state:
     step_solver: _StepSolver | None = None
     while True:
         lin = state.lin
+        assert lin.g is not None  # the iterate is linearised with Jacobians
         g_norm = float(np.max(np.abs(lin.g))) if problem.n else 0.0
         if g_norm <= opt.gtol:
             return 1
@@ -1179,6 +1191,7 @@ def _solve_result(problem: _CompiledProblem, blocks: Mapping[str, ParameterBlock
                   opt: SolverOptions, t0: float) -> SolveResult:
     """Assemble the :class:`SolveResult` of a finished run (normal equations at the final point)."""
     lin, x = state.lin, state.x
+    assert lin.g is not None  # the final point is linearised with Jacobians
     info = NormalEquations(
         H=None if problem.matrix_free else problem.assemble(lin, range(len(problem.sizes))),
         g=lin.g.copy(),
@@ -1198,7 +1211,10 @@ def _solve_result(problem: _CompiledProblem, blocks: Mapping[str, ParameterBlock
         "LM: %s cost %.6e -> %.6e after %d iteration(s), %d evaluation(s), %.3f s",
         STATUS_MESSAGES[status], initial_cost, lin.cost, state.it, problem.n_evaluations, wall,
     )
-    concat = (lambda arrs: np.concatenate(arrs) if arrs else np.zeros(0))
+
+    def concat(arrs: Sequence[np.ndarray]) -> np.ndarray:
+        return np.concatenate(arrs) if arrs else np.zeros(0)
+
     return SolveResult(
         values=MappingProxyType(dict(x)),
         blocks=MappingProxyType(final_blocks),

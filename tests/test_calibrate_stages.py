@@ -5,6 +5,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+
 from conftest import tiny_calibration_config
 
 from lsq_calib import calibrate as C

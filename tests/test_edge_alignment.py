@@ -4,9 +4,9 @@ import pytest
 
 from lsq_calib.camera import Camera
 from lsq_calib.errors import ConfigError
+from lsq_calib.features import edge_distance_field, lidar_edge_points, scan_rings
 from lsq_calib.geometry import se3_exp, se3_inverse, transform_points
 from lsq_calib.residuals import EXTRINSIC
-from lsq_calib.features import edge_distance_field, lidar_edge_points, scan_rings
 from lsq_calib.residuals.edge_alignment import EdgeAlignmentResidual, EdgeFrame
 from lsq_calib.sampling import sample_image
 from lsq_calib.solver import ParameterBlock, SolverOptions, Term, solve

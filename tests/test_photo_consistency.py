@@ -5,14 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from test_residuals import CAM, SMOOTH, T_CAM_LIDAR, T_WORLD_LIDAR, T_cam_world, plane_scene, random_scene
+
 from lsq_calib.errors import ConfigError
-from lsq_calib.geometry import se3_exp, se3_from_rt, se3_inverse, transform_points
 from lsq_calib.features import Observations, select_observations
+from lsq_calib.geometry import se3_exp, se3_from_rt, se3_inverse, transform_points
 from lsq_calib.observability import photo_consistency_information
 from lsq_calib.residuals import EXTRINSIC, ExposureGaugeResidual, PhotoConsistencyResidual, fitted_colors, proxy_values
 from lsq_calib.sampling import sample_image
-
-from test_residuals import CAM, SMOOTH, T_CAM_LIDAR, T_WORLD_LIDAR, T_cam_world, plane_scene, random_scene
 
 
 def smooth_image(t: int) -> np.ndarray:
@@ -66,8 +66,12 @@ def fd_jacobian(block, values, name, eps):
     cols = []
     for k in range(base.size):
         v_p, v_m = dict(values), dict(values)
-        x = base.copy(); x[k] += eps; v_p[name] = x
-        x = base.copy(); x[k] -= eps; v_m[name] = x
+        x = base.copy()
+        x[k] += eps
+        v_p[name] = x
+        x = base.copy()
+        x[k] -= eps
+        v_m[name] = x
         cols.append((block.evaluate(v_p, False, frozenset())[0] - block.evaluate(v_m, False, frozenset())[0]) / (2 * eps))
     return np.column_stack(cols)
 

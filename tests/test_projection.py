@@ -4,11 +4,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from reference_renderer import ewa_project
+
 from lsq_calib.camera import Camera
 from lsq_calib.errors import ConfigError
 from lsq_calib.geometry import se3_exp, se3_from_rt, so3_exp
 from lsq_calib.projection import N_DIFF, N_OUT, ProjectionKernel
-from reference_renderer import ewa_project
 
 CAM = Camera(700.0, 710.0, 600.0, 180.0, 1242, 375)
 

@@ -5,12 +5,13 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
+from reference_renderer import reference_render
+
 from lsq_calib.camera import Camera
 from lsq_calib.errors import ConfigError
 from lsq_calib.geometry import se3_exp, se3_from_rt, se3_inverse, so3_exp
 from lsq_calib.proxy import GaussianProxy
 from lsq_calib.render import OUTPUTS, RenderConfig, render
-from reference_renderer import reference_render
 
 CAM = Camera(40.0, 42.0, 19.5, 14.2, 40, 30)
 # Smooth settings for finite differences: footprints so wide that their edge is ~1e-14, no early

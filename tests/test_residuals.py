@@ -25,7 +25,7 @@ from lsq_calib.residuals import (
     split_param_jacobian,
     virtual_pose,
 )
-from lsq_calib.sampling import lidar_inverse_depth_samples, sample_image
+from lsq_calib.sampling import lidar_inverse_depth_samples
 
 CAM = Camera(40.0, 42.0, 19.5, 14.2, 40, 30)
 # smooth settings for finite differences: wide footprints whose edge is ~1e-14, no early termination

@@ -1,8 +1,6 @@
-"""Overlays: projection of scans, depth colours, drawing order, PNG output; the overlay script."""
+"""Overlays: projection of scans, depth colours, drawing order, PNG output; the overlay diagnostic (lsq_calib.diag)."""
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -209,14 +207,11 @@ def test_label_and_ply(tmp_path: Path, rng: np.random.Generator) -> None:
 
 
 @pytest.mark.kitti
-def test_overlay_script(kitti_sample: Path, tmp_path: Path) -> None:
-    out = tmp_path / "o.png"
-    script = Path(__file__).resolve().parents[1] / "scripts" / "overlay_kitti.py"
-    proc = subprocess.run(
-        [sys.executable, str(script), str(kitti_sample), "--out", str(out)], capture_output=True, text=True, timeout=120
-    )
-    assert proc.returncode == 0, proc.stderr
-    overlay = read_image(out)
+def test_overlay_diagnostic(kitti_sample: Path, tmp_path: Path) -> None:
+    from lsq_calib.diag import main
+
+    assert main(["overlay", "--dataset", "kitti", "--root", str(kitti_sample), "--seq", "0", "--out", str(tmp_path)]) == 0
+    overlay = read_image(tmp_path / "overlay_frame0.png")
     original = read_image(kitti_sample / "sequences" / "00" / "image_2" / "000000.png")
     assert overlay.shape == original.shape == (375, 1242, 3)
     changed = np.any(overlay != original, axis=2)

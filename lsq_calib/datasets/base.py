@@ -1,9 +1,9 @@
 """The one dataset interface every adaptor returns: a lazily read :class:`Sequence`."""
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -89,7 +89,7 @@ class Sequence:
     def has_poses(self) -> bool:
         return self.T_world_lidar is not None
 
-    def select(self, frames: slice | str | None) -> "Sequence":
+    def select(self, frames: slice | str | None) -> Sequence:
         """A sub-sequence (``slice`` or ``"start:stop:step"``); poses and ids follow."""
         if not isinstance(frames, slice):
             frames = parse_frame_selection(frames)
@@ -105,6 +105,6 @@ class Sequence:
             frame_ids=np.asarray(self.frame_ids)[idx],
         )
 
-    def with_poses(self, T_world_lidar: np.ndarray, source: str) -> "Sequence":
+    def with_poses(self, T_world_lidar: np.ndarray, source: str) -> Sequence:
         """The same sequence with poses (N, 4, 4) from ``source`` (e.g. LiDAR odometry)."""
         return replace(self, T_world_lidar=np.asarray(T_world_lidar, dtype=float), pose_source=source)

@@ -52,7 +52,7 @@ def read_point_cloud(path: str | Path) -> np.ndarray:
     import open3d as o3d
 
     try:
-        pcd = o3d.t.io.read_point_cloud(str(path))
+        pcd = o3d.t.io.read_point_cloud(str(path))  # type: ignore[arg-type]  # open3d's stub says PathLike; it takes str
     except Exception as exc:
         raise InputError(path, f"cannot read point cloud ({exc})") from None
     if "positions" not in pcd.point:

@@ -1,6 +1,14 @@
 """Feature extraction and data association: inputs of the residual blocks that depend on no parameter
 being solved for within a stage (edge points, image edges, distance fields, observation sets)."""
-from .edges import canny_edges, distance_field, edge_distance_field, edge_support, lidar_edge_points, points_in_view, scan_rings
+from .edges import (
+    canny_edges,
+    distance_field,
+    edge_distance_field,
+    edge_support,
+    lidar_edge_points,
+    points_in_view,
+    scan_rings,
+)
 from .observations import Observations, contour_window_px, select_observations
 
 __all__ = [

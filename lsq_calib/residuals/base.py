@@ -27,6 +27,7 @@ import logging
 from collections.abc import Iterable, Mapping, Sequence
 from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.sparse as sp
@@ -36,6 +37,9 @@ from ..errors import ConfigError
 from ..geometry import se3_inverse
 from ..proxy import BLOCKS, GaussianProxy
 from ..render import RenderConfig, render
+
+if TYPE_CHECKING:
+    from ..solver import Jacobian
 
 log = logging.getLogger(__name__)
 
@@ -156,9 +160,9 @@ def split_param_jacobian(
     return {name: J[:, slices[name]] for name in names if name in slices}
 
 
-def stack_jacobians(parts: Sequence[Mapping[str, object]], names: Iterable[str]) -> dict[str, object]:
+def stack_jacobians(parts: Sequence[Mapping[str, Jacobian]], names: Iterable[str]) -> dict[str, Jacobian]:
     """Stack per-frame Jacobians row-wise: dense arrays with ``np.vstack``, sparse with ``sp.vstack``."""
-    out: dict[str, object] = {}
+    out: dict[str, Jacobian] = {}
     for name in names:
         blocks = [p[name] for p in parts]
         if any(sp.issparse(b) for b in blocks):
@@ -314,7 +318,7 @@ class VirtualInverseDepthResidual(RenderedResidual):
     Parameters are those of :class:`RenderedResidual`; targets are (P,) inverse depths > 0, 1/m.
     """
 
-    parameter_names = (EXTRINSIC,) + GEOMETRY_BLOCKS
+    parameter_names: tuple[str, ...] = (EXTRINSIC,) + GEOMETRY_BLOCKS
 
     def __init__(self, template: GaussianProxy, camera: Camera, T_world_lidar: np.ndarray,
                  samples: Sequence[FrameSamples], render_config: RenderConfig = RenderConfig()) -> None:
@@ -353,7 +357,7 @@ class VirtualInverseDepthResidual(RenderedResidual):
         return r, jac, alpha, depth
 
     def evaluate(self, values: Mapping[str, np.ndarray], want_jacobians: bool,
-                 active: AbstractSet[str]) -> tuple[np.ndarray, dict[str, object]]:
+                 active: AbstractSet[str]) -> tuple[np.ndarray, dict[str, Jacobian]]:
         """Residuals (m,) = rendered minus target inverse depth, 1/m; Jacobians for ``active``."""
         r, jac, _, _ = self._forward(values, want_jacobians, active)
         return r, jac

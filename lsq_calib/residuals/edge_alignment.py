@@ -25,7 +25,6 @@ holds. Residuals are unweighted pixels; the term's weight is ``1 / sigma_edge_px
 """
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, field
@@ -66,7 +65,7 @@ class EdgeAlignmentResidual:
     ``parameter_names = ("T_cam_lidar",)``.
     """
 
-    parameter_names = (EXTRINSIC,)
+    parameter_names: tuple[str, ...] = (EXTRINSIC,)
 
     def __init__(self, camera: Camera, frames: Sequence[EdgeFrame], max_px: float, group_cell_m: float = 2.0) -> None:
         if camera.has_distortion:
@@ -98,7 +97,7 @@ class EdgeAlignmentResidual:
             else:
                 p_cam = transform_points(T_cam_lidar, f.points_lidar)
             r = np.full(len(p_cam), self.max_px)
-            J = np.zeros((len(p_cam), 6)) if need_J else None
+            J: np.ndarray | None = np.zeros((len(p_cam), 6)) if need_J else None  # None unless need_J
             front = p_cam[:, 2] > 0.1
             if np.any(front):
                 if need_J:
@@ -111,10 +110,10 @@ class EdgeAlignmentResidual:
                 # LM: every step that pushed one point out cost +90 at half resolution)
                 vals, grad = sample_image_with_gradient(f.distance, uv, g_u, g_v)  # (n, 1), (n, 1, 2)
                 r[idx] = vals[:, 0]
-                if need_J:
+                if J is not None:
                     J[idx] = np.einsum("ni,nij,njk->nk", grad[:, 0], duv, dp[idx])
             r_parts.append(r)
-            if need_J:
+            if J is not None:
                 J_parts.append(J)
         r_all = np.concatenate(r_parts)
         return r_all, ({EXTRINSIC: np.concatenate(J_parts)} if need_J else {})

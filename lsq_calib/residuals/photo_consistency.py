@@ -38,6 +38,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Mapping
 from collections.abc import Set as AbstractSet
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.sparse as sp
@@ -49,6 +50,9 @@ from ..geometry import se3_inverse
 from ..proxy import GaussianProxy
 from ..sampling import image_gradients, sample_image_with_gradient
 from .base import EXTRINSIC, proxy_from_values, world_cell_groups
+
+if TYPE_CHECKING:
+    from ..solver import Jacobian
 
 log = logging.getLogger(__name__)
 
@@ -68,7 +72,7 @@ class PhotoConsistencyResidual:
     ``parameter_names = ("T_cam_lidar", "means", "colors", "exposure")``.
     """
 
-    parameter_names = (EXTRINSIC, "means", "colors", "exposure")
+    parameter_names: tuple[str, ...] = (EXTRINSIC, "means", "colors", "exposure")
 
     def __init__(self, template: GaussianProxy, camera: Camera, T_world_lidar: np.ndarray,
                  observations: Observations, images: Mapping[int, np.ndarray], group_cell_m: float = 2.0) -> None:
@@ -112,7 +116,7 @@ class PhotoConsistencyResidual:
         return len(self.obs)
 
     def evaluate(self, values: Mapping[str, np.ndarray], want_jacobians: bool,
-                 active: AbstractSet[str]) -> tuple[np.ndarray, dict[str, object]]:
+                 active: AbstractSet[str]) -> tuple[np.ndarray, dict[str, Jacobian]]:
         """Residuals (K,) ``I_t(u) - (a_t c_g + b_t)``, intensity; Jacobians for ``active``."""
         proxy = proxy_from_values(self.template, values)
         T_cam_lidar = np.asarray(values[EXTRINSIC], dtype=float)
@@ -150,7 +154,7 @@ class PhotoConsistencyResidual:
                     R_all[rows] = T_cw[:3, :3]
         if not want:
             return r, {}
-        jac: dict[str, object] = {}
+        jac: dict[str, Jacobian] = {}
         rows = np.arange(K)
         if EXTRINSIC in active:
             J = np.empty((K, 6))
@@ -158,6 +162,7 @@ class PhotoConsistencyResidual:
             J[:, 3:] = np.cross(p_all, g_p)  # g @ (-[p]x) = (p x g)
             jac[EXTRINSIC] = J
         if "means" in active:
+            assert R_all is not None  # allocated above for "means"
             d_mu = np.einsum("pj,pjk->pk", g_p, R_all)
             cols = 3 * g_idx[:, None] + np.arange(3)
             jac["means"] = sp.csr_matrix((d_mu.ravel(), (np.repeat(rows, 3), cols.ravel())),
@@ -201,7 +206,7 @@ class ExposureGaugeResidual:
     the appearance block of the normal equations is singular. Residuals (2,) ``[a_ref - 1, b_ref]``.
     """
 
-    parameter_names = ("exposure",)
+    parameter_names: tuple[str, ...] = ("exposure",)
 
     def __init__(self, template: GaussianProxy, frame: int) -> None:
         if not 0 <= frame < template.n_frames:
@@ -210,7 +215,7 @@ class ExposureGaugeResidual:
         self.n_exposure = template.exposure.size
 
     def evaluate(self, values: Mapping[str, np.ndarray], want_jacobians: bool,
-                 active: AbstractSet[str]) -> tuple[np.ndarray, dict[str, object]]:
+                 active: AbstractSet[str]) -> tuple[np.ndarray, dict[str, Jacobian]]:
         e = np.asarray(values["exposure"], dtype=float).reshape(-1, 2)[self.frame]
         r = np.array([e[0] - 1.0, e[1]])
         if not (want_jacobians and "exposure" in active):

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from collections.abc import Set as AbstractSet
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -24,6 +25,9 @@ from ..errors import ConfigError
 from ..proxy import GaussianProxy
 from ..render import RenderConfig, render
 from .base import EXTRINSIC, PROXY_BLOCKS, FrameSamples, RenderedResidual, split_param_jacobian, stack_jacobians
+
+if TYPE_CHECKING:
+    from ..solver import Jacobian
 
 
 class PhotometricResidual(RenderedResidual):
@@ -40,7 +44,7 @@ class PhotometricResidual(RenderedResidual):
     ``parameter_names = ("T_cam_lidar",) + PROXY_BLOCKS``.
     """
 
-    parameter_names = (EXTRINSIC,) + PROXY_BLOCKS
+    parameter_names: tuple[str, ...] = (EXTRINSIC,) + PROXY_BLOCKS
 
     def __init__(self, template: GaussianProxy, camera: Camera, T_world_lidar: np.ndarray,
                  samples: Sequence[FrameSamples], render_config: RenderConfig = RenderConfig()) -> None:
@@ -54,7 +58,7 @@ class PhotometricResidual(RenderedResidual):
         self._targets = [s.target.reshape(-1) for s in self.samples]
 
     def evaluate(self, values: Mapping[str, np.ndarray], want_jacobians: bool,
-                 active: AbstractSet[str]) -> tuple[np.ndarray, dict[str, object]]:
+                 active: AbstractSet[str]) -> tuple[np.ndarray, dict[str, Jacobian]]:
         """Residuals (m,) = target - exposed render; Jacobians (m, size) for ``active``."""
         proxy = self._proxy(values)
         T_cam_lidar = self._extrinsic(values)
