@@ -172,7 +172,7 @@ def test_same_seed_same_bytes_other_seed_other_world(tmp_path: Path) -> None:
     a = generate_synthetic(TINY, tmp_path / "a")
     b = generate_synthetic(TINY, tmp_path / "b")
     files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
-    assert len(files) == 2 * 2 + 4  # images, scans, calib, times, poses, ground truth
+    assert len(files) == 3 * 2 + 4  # images, scans, dynamic labels (a moving car), calib, times, poses, truth
     for rel in files:
         assert filecmp.cmp(a / rel, b / rel, shallow=False), f"{rel} differs between two builds of one seed"
     c = generate_synthetic(replace(TINY, seed=12), tmp_path / "c")

@@ -11,6 +11,9 @@ Output layout (KITTI odometry, read back by :func:`lsq_calib.datasets.kitti.load
     out_dir/
       sequences/00/image_2/000000.png ...   RGB 8-bit
       sequences/00/velodyne/000000.bin ...  float32 (x, y, z, intensity), LiDAR frame, metres
+      sequences/00/dynamic/000000.npy ...   int16 (M,) per scan point: index of the moving body it
+                                            lies on, -1 static (only when the config has moving
+                                            objects; see load_dynamic_labels)
       sequences/00/calib.txt                P0..P3 = K [I | t_i], Tr = T_cam0_lidar (3x4 each)
       sequences/00/times.txt                seconds
       poses/00.txt                          T_world_cam0 = T_world_lidar @ inv(Tr)
@@ -27,9 +30,17 @@ frame. Intrinsics are KITTI's rectified ``K`` (1242 x 375), scaled by ``image_sc
 Simplifications (say them when results are compared with real data): the LiDAR fires all its
 rays at the frame instant (no rolling sweep, i.e. perfectly de-skewed), the camera is a global
 shutter exposed at the same instant, there is no lens distortion and no ego-car body.
+
+Ground truth of moving objects
+------------------------------
+Every LiDAR ray knows whether it hit a moving body (:attr:`.synthetic_scene.Hits.body`); the
+generator stores that per scan point in ``sequences/00/dynamic/`` for configs with moving objects
+(:attr:`SyntheticConfig.has_moving_objects`) and :func:`load_dynamic_labels` reads it back as a
+boolean mask per frame (and builds it, once, for a cached dataset made before the labels existed).
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import logging
@@ -47,7 +58,15 @@ from ..errors import ConfigError, InputError
 from ..geometry import is_rigid, se3_inverse
 from .base import Sequence
 from .io import write_poses_txt
-from .synthetic_scene import LANE_WIDTH, RoadPath, World, build_world
+from .synthetic_scene import (
+    LANE_WIDTH,
+    RoadPath,
+    VehicleSpec,
+    World,
+    build_world,
+    profile_integral,
+    validate_speed_profile,
+)
 
 log = logging.getLogger(__name__)
 
@@ -112,6 +131,15 @@ class SyntheticConfig:
         in the ego lane, never slower than the ego + 1 m/s).
     moving_car_speed_mps : their speed, m/s.
     T_cam_lidar : row-major 16 numbers of a custom rigid extrinsic; ``None``: the KITTI rig.
+    speed_profile : ego speed over time as knots ``((time_s, factor), ...)``: the ego drives at
+        ``speed_mps * factor(t)``, the factor (dimensionless, >= 0) interpolated linearly between
+        knots (times in s, strictly increasing) and held before the first and after the last; a
+        factor of 0 between two knots is a stop (identical poses; the body sway follows the
+        distance driven, so it pauses too). Empty (default): constant ``speed_mps``.
+    traffic : extra moving vehicles, ``"none"`` or ``"crawl"`` (stop-and-go city traffic, see
+        :func:`traffic_vehicles`: a 10 m box truck alongside the ego in the adjacent (left) lane
+        that stops and starts, a faster car ahead in that lane, and a car crossing the road ahead
+        at right angles through a cross street). Meant for a crawling ego (``speed_mps`` ~ 1).
     """
 
     seed: int = 0
@@ -138,6 +166,8 @@ class SyntheticConfig:
     moving_car_speed_mps: float = 10.0
     T_cam_lidar: tuple[float, ...] | None = None
     noise_seed: int | None = None
+    speed_profile: tuple[tuple[float, float], ...] = ()
+    traffic: str = "none"
 
     def __post_init__(self) -> None:
         def need(ok: bool, what: str) -> None:
@@ -169,14 +199,49 @@ class SyntheticConfig:
             need(T.size == 16, f"T_cam_lidar needs 16 numbers (row-major 4x4), got {T.size}")
             need(is_rigid(T.reshape(4, 4)), "T_cam_lidar must be a rigid transform")
             object.__setattr__(self, "T_cam_lidar", tuple(float(x) for x in T.ravel()))
+        try:
+            object.__setattr__(self, "speed_profile", validate_speed_profile(self.speed_profile))
+        except ValueError as exc:
+            raise ConfigError(f"SyntheticConfig: speed_profile: {exc}") from None
+        need(self.traffic in TRAFFIC_KINDS, f"traffic must be one of {', '.join(TRAFFIC_KINDS)}, got '{self.traffic}'")
+
+    @property
+    def has_moving_objects(self) -> bool:
+        """Whether the world holds moving bodies (then the scans come with dynamic labels)."""
+        return self.n_moving_cars > 0 or self.traffic != "none"
+
+    def as_dict(self) -> dict:
+        """The fields as written to ``ground_truth.json``: those added after generator version 2
+        (:data:`_LATE_FIELDS`) are left out while at their defaults, so that older datasets' files
+        and keys stay as they were."""
+        config = asdict(self)
+        for name, default in _LATE_FIELDS.items():
+            if config[name] == default:
+                del config[name]
+        return config
+
+    @classmethod
+    def from_dict(cls, data: dict) -> SyntheticConfig:
+        """The config of a ``ground_truth.json`` ``config`` entry (lists back to tuples)."""
+        def tuples(v):
+            return tuple(tuples(x) for x in v) if isinstance(v, (list, tuple)) else v
+
+        return cls(**{k: tuples(v) for k, v in data.items()})
 
     def hash(self) -> str:
         """Stable 16-hex-digit key of this config and the generator version (cache folder name)."""
-        config = asdict(self)
+        config = self.as_dict()
         if self.noise_seed is None:
             del config["noise_seed"]  # keys of configs from before the field existed stay valid
         payload = json.dumps({"version": GENERATOR_VERSION, "config": config}, sort_keys=True)
         return hashlib.sha256(payload.encode()).hexdigest()[:16]
+
+
+TRAFFIC_KINDS = ("none", "crawl")
+
+#: Fields added while GENERATOR_VERSION stayed "2", with their defaults: left out of the hash and of
+#: ``ground_truth.json`` at these values, so that existing cache keys and files do not change.
+_LATE_FIELDS: dict[str, object] = {"speed_profile": (), "traffic": "none"}
 
 
 #: Ready-made hard and easy cases; ``replace(PRESETS[name], seed=...)`` for variations.
@@ -189,6 +254,15 @@ PRESETS: dict[str, SyntheticConfig] = {
     "dynamic": SyntheticConfig(n_moving_cars=3),
     "degenerate_straight": SyntheticConfig(trajectory="straight", scene="open_road", body_motion_deg=0.0),
     "sparse16": SyntheticConfig(lidar_beams=16, lidar_azimuth_step_deg=0.2),
+    # stop-and-go city traffic: 0.08 m per frame, standing still at frames 8..11 (t = 0.8..1.1 s),
+    # a truck and a car alongside in the adjacent lane, a car crossing ahead (traffic_vehicles)
+    "traffic": SyntheticConfig(
+        speed_mps=0.8, trajectory="straight", traffic="crawl",
+        speed_profile=((0.6, 1.0), (0.8, 0.0), (1.1, 0.0), (1.3, 1.0)),
+    ),
+    # 1 m per frame on a straight street (parked cars, poles, facades): large steps between frames,
+    # no turning (only the default body sway rotates the rig)
+    "straight_fast": SyntheticConfig(speed_mps=10.0, trajectory="straight"),
 }
 
 
@@ -254,9 +328,24 @@ def make_rig(config: SyntheticConfig) -> Rig:
 
 
 # --------------------------------------------------------------------------------------- motion
+def ego_arc_length(config: SyntheticConfig, times: np.ndarray) -> np.ndarray:
+    """Arc length (m) the ego has driven along the road at ``times`` (s): ``speed_mps * t`` or, with
+    a ``speed_profile``, ``speed_mps * profile_integral(speed_profile, t)``."""
+    if not config.speed_profile:
+        return config.speed_mps * times
+    return config.speed_mps * profile_integral(config.speed_profile, times)
+
+
+def _planned_distance(config: SyntheticConfig) -> float:
+    """Distance the ego covers in the sequence (for the layout; at least one frame's worth)."""
+    if not config.speed_profile:
+        return config.speed_mps * max(config.n_frames - 1, 1) / config.frame_rate_hz
+    return float(ego_arc_length(config, np.array([max(config.n_frames - 1, 1) / config.frame_rate_hz]))[0])
+
+
 def road_path(config: SyntheticConfig) -> RoadPath:
     """Centre line of the road: straight, or straight then a left arc (<= 80 deg) then straight."""
-    distance = config.speed_mps * max(config.n_frames - 1, 1) / config.frame_rate_hz
+    distance = _planned_distance(config)
     if config.trajectory == "straight":
         return RoadPath(((1000.0, 0.0),))
     straight = max(0.5 * distance, 2.0)
@@ -271,20 +360,22 @@ def ego_trajectory(config: SyntheticConfig, path: RoadPath | None = None) -> tup
     """Timestamps (N,) s and LiDAR poses ``T_world_lidar`` (N, 4, 4) of the ego drive.
 
     The LiDAR sits ``lidar_height_m`` above the road in the ego lane, x along the lane, with a
-    smooth roll/pitch sway of ``body_motion_deg`` (phases from the seed).
+    smooth roll/pitch sway of ``body_motion_deg`` (phases from the seed). The sway runs on the
+    clock, or with a ``speed_profile`` on the time driven at full speed (it pauses in a stop).
     """
     path = path or road_path(config)
     times = np.arange(config.n_frames) / config.frame_rate_hz
-    s = config.speed_mps * times
+    s = ego_arc_length(config, times)
     xy, heading = path.pose(s)
     left = np.stack([-np.sin(heading), np.cos(heading)], axis=1)
     pos = xy + EGO_LANE_D * left
     rng = np.random.default_rng([config.seed, 3])
     phase = rng.uniform(0, 2 * np.pi, 3)
     amp = np.radians(config.body_motion_deg)
-    roll = amp * np.sin(2 * np.pi * 0.7 * times + phase[0])
-    pitch = amp * np.sin(2 * np.pi * 1.1 * times + phase[1])
-    bob = 0.03 * config.body_motion_deg * np.sin(2 * np.pi * 1.6 * times + phase[2])
+    clock = profile_integral(config.speed_profile, times) if config.speed_profile else times
+    roll = amp * np.sin(2 * np.pi * 0.7 * clock + phase[0])
+    pitch = amp * np.sin(2 * np.pi * 1.1 * clock + phase[1])
+    bob = 0.03 * config.body_motion_deg * np.sin(2 * np.pi * 1.6 * clock + phase[2])
     T = np.tile(np.eye(4), (config.n_frames, 1, 1))
     for i in range(config.n_frames):
         cz, sz = np.cos(heading[i]), np.sin(heading[i])
@@ -300,7 +391,7 @@ def ego_trajectory(config: SyntheticConfig, path: RoadPath | None = None) -> tup
 
 def moving_car_specs(config: SyntheticConfig) -> tuple[tuple[float, float, float], ...]:
     """``(s0 m, d m, speed m/s)`` of each moving car (see :class:`SyntheticConfig`)."""
-    distance = config.speed_mps * max(config.n_frames - 1, 1) / config.frame_rate_hz
+    distance = _planned_distance(config)
     specs = []
     for k in range(config.n_moving_cars):
         if k % 2 == 0:  # oncoming in the left lane, meeting the ego during the sequence
@@ -309,6 +400,44 @@ def moving_car_specs(config: SyntheticConfig) -> tuple[tuple[float, float, float
             speed = max(config.moving_car_speed_mps, config.speed_mps + 1.0)
             specs.append((12.0 + 9.0 * (k // 2), EGO_LANE_D, speed))
     return tuple(specs)
+
+
+#: The crawl scenario: truck (length, width, height), m, and the stop-and-go profile of the truck
+#: (it brakes a little after the ego and moves off later: ego standing 0.8..1.1 s, truck 0.9..1.3 s).
+CRAWL_TRUCK_SIZE = (10.0, 2.5, 3.5)
+CRAWL_TRUCK_PROFILE = ((0.7, 1.0), (0.9, 0.0), (1.3, 0.0), (1.5, 1.0))
+CRAWL_CROSS_STREET_AHEAD_M = 20.0  # cross street centre beyond the end of the ego's drive
+
+
+def cross_streets(config: SyntheticConfig) -> tuple[float, ...]:
+    """Arc lengths (m) of the cross streets of ``config``'s world (``traffic="crawl"``: one ahead)."""
+    if config.traffic == "crawl":
+        return (_planned_distance(config) + CRAWL_CROSS_STREET_AHEAD_M,)
+    return ()
+
+
+def traffic_vehicles(config: SyntheticConfig) -> tuple[VehicleSpec, ...]:
+    """The vehicles of ``config.traffic`` (after the ``n_moving_cars`` cars in ``World.moving``).
+
+    ``"crawl"`` (road coordinates: s along the road from the ego's start, d to the left; the ego
+    drives at d = -1.75 m, the adjacent lane is at d = +1.75 m, same direction of travel):
+
+    0. a box truck of :data:`CRAWL_TRUCK_SIZE` in the adjacent lane, centred 1 m behind the ego's
+       start (it covers the ego from 6 m behind to 4 m ahead), 1.0 m/s with a stop
+       (:data:`CRAWL_TRUCK_PROFILE`): 2.25 m from the LiDAR to its side;
+    1. a car in the adjacent lane 8 m ahead, 2.5 m/s (pulling away);
+    2. a car crossing the road at right angles (heading +90 deg: from right to left) in the cross
+       street :func:`cross_streets`, from 11 m right of the centre line, 6 m/s: it crosses the
+       camera's view during the stop.
+    """
+    if config.traffic != "crawl":
+        return ()
+    lane = -EGO_LANE_D
+    return (
+        VehicleSpec("truck", s0=-1.0, d0=lane, speed=1.0, speed_profile=CRAWL_TRUCK_PROFILE, size=CRAWL_TRUCK_SIZE),
+        VehicleSpec("car", s0=8.0, d0=lane, speed=2.5),
+        VehicleSpec("car", s0=cross_streets(config)[0], d0=-11.0, speed=6.0, heading=np.pi / 2),
+    )
 
 
 def lidar_elevations_deg(beams: int) -> np.ndarray:
@@ -384,6 +513,11 @@ class SyntheticDrive:
 
     def render_scan(self, i: int, with_noise: bool = True) -> np.ndarray:
         """Scan of frame ``i``: (M, 4) float32 ``x, y, z`` (m, LiDAR frame) and intensity (albedo luma)."""
+        return self.render_scan_with_labels(i, with_noise)[0]
+
+    def render_scan_with_labels(self, i: int, with_noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Scan of frame ``i`` (as :meth:`render_scan`) and, per point, the index into
+        ``world.moving`` of the moving body it lies on (-1: static): ``((M, 4) float32, (M,) int16)``."""
         cfg = self.config
         if self._lidar_dirs is None:
             self._lidar_dirs = lidar_directions(cfg)
@@ -401,7 +535,7 @@ class SyntheticDrive:
             if cfg.lidar_dropout > 0:
                 keep &= rng.random(r.shape) >= cfg.lidar_dropout
         p_lidar = d_lidar[keep] * r[keep, None]
-        return np.column_stack([p_lidar, intensity[keep]]).astype(np.float32)
+        return np.column_stack([p_lidar, intensity[keep]]).astype(np.float32), hits.body[keep].astype(np.int16)
 
     def camera_rays(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """World origin (3,) and unit directions (H * W * k * k, 3) of frame ``i``'s camera rays."""
@@ -433,7 +567,7 @@ def build_drive(config: SyntheticConfig = SyntheticConfig()) -> SyntheticDrive:
     """World, rig, trajectory and exposures of ``config`` (deterministic; nothing is rendered yet)."""
     path = road_path(config)
     times, T_world_lidar = ego_trajectory(config, path)
-    distance = config.speed_mps * times[-1]
+    distance = float(ego_arc_length(config, times[-1:])[0])
     world = build_world(
         config.seed,
         path,
@@ -442,6 +576,8 @@ def build_drive(config: SyntheticConfig = SyntheticConfig()) -> SyntheticDrive:
         kind=config.scene,
         ego_s_range=(0.0, distance),
         moving_cars=moving_car_specs(config),
+        vehicles=traffic_vehicles(config),
+        cross_streets=cross_streets(config),
     )
     rng = np.random.default_rng([config.seed, 6])
     gains = 1.0 + config.exposure_gain_sigma * rng.standard_normal(config.n_frames)
@@ -480,17 +616,21 @@ def generate_synthetic(config: SyntheticConfig, out_dir: str | Path) -> Path:
     _write_calib(seq / "calib.txt", drive.rig)
     (seq / "times.txt").write_text("".join(f"{t:.6e}\n" for t in drive.timestamps))
     write_poses_txt(out_dir / "poses" / f"{SEQUENCE}.txt", drive.T_world_lidar @ se3_inverse(drive.rig.Tr))
+    if config.has_moving_objects:
+        (seq / DYNAMIC_DIR).mkdir(parents=True, exist_ok=True)
     n_points = []
     for i in range(config.n_frames):
-        scan = drive.render_scan(i)
+        scan, body = drive.render_scan_with_labels(i)
         scan.tofile(seq / "velodyne" / f"{i:06d}.bin")
+        if config.has_moving_objects:
+            np.save(seq / DYNAMIC_DIR / f"{i:06d}.npy", body)
         _write_png(seq / "image_2" / f"{i:06d}.png", drive.render_image(i))
         n_points.append(len(scan))
     cam = drive.rig.camera
     truth = {
         "generator": "lsq_calib.datasets.synthetic",
         "generator_version": GENERATOR_VERSION,
-        "config": asdict(config),
+        "config": config.as_dict(),
         "config_hash": config.hash(),
         "T_cam_lidar": drive.rig.T_cam_lidar.tolist(),
         "T_cam0_lidar": drive.rig.Tr.tolist(),
@@ -503,10 +643,94 @@ def generate_synthetic(config: SyntheticConfig, out_dir: str | Path) -> Path:
         "moving_cars_s0_d_speed": [list(s) for s in moving_car_specs(config)],
         "points_per_scan": n_points,
     }
+    if config.traffic != "none":  # (only for the newer configs: older datasets' files stay as they were)
+        truth["moving_bodies"] = [
+            {"kind": b.kind, "s0": b.s0, "d0": b.d, "speed_mps": b.speed, "heading_rad": b.heading,
+             "speed_profile": [list(k) for k in b.speed_profile],
+             "bounds_local": b.bounds_local.tolist()}
+            for b in drive.world.moving
+        ]
+        truth["cross_streets_s"] = list(cross_streets(config))
+        truth["dynamic_labels"] = f"sequences/{SEQUENCE}/{DYNAMIC_DIR}/NNNNNN.npy: int16 moving-body index, -1 static"
     (out_dir / "ground_truth.json").write_text(json.dumps(truth, indent=1))
     log.info("synthetic sequence %s: %d frames in %.1f s -> %s", config.hash(), config.n_frames,
              time.perf_counter() - t_start, out_dir)
     return out_dir
+
+
+# --------------------------------------------------------------------------------------- dynamic labels
+DYNAMIC_DIR = "dynamic"
+
+
+def dynamic_label_path(scan_path: str | Path) -> Path:
+    """Label file of a synthetic scan: ``sequences/00/velodyne/000007.bin`` -> ``sequences/00/dynamic/000007.npy``."""
+    scan_path = Path(scan_path)
+    return scan_path.parent.parent / DYNAMIC_DIR / f"{scan_path.stem}.npy"
+
+
+@functools.lru_cache(maxsize=1)
+def _drive_of(config: SyntheticConfig) -> SyntheticDrive:
+    """The drive of ``config``, kept for labelling the next frames of the same dataset."""
+    return build_drive(config)
+
+
+def load_dynamic_labels(sequence: Sequence, i: int, instances: bool = False) -> np.ndarray:
+    """Ground-truth moving-object labels of the points of ``sequence.scan(i)`` (a synthetic sequence).
+
+    Parameters
+    ----------
+    sequence : a sequence from :func:`load_synthetic` (or the KITTI reader on a synthetic dataset),
+        any frame selection: the labels follow the scan files.
+    i : frame index within ``sequence``.
+    instances : return the moving-body index per point instead of the mask.
+
+    Returns
+    -------
+    (M,) bool, True where the point lies on a moving body at that frame's time (M = len(scan(i)));
+    with ``instances``: (M,) int16, the index into ``build_drive(config).world.moving`` (the
+    ``n_moving_cars`` cars, then :func:`traffic_vehicles`), -1 for static points.
+
+    A config without moving objects has no label files: all False (-1). A cached dataset with
+    moving objects built before the labels existed gets its label file now (the scan is re-cast
+    and must match the stored one exactly; written atomically next to it).
+
+    Raises
+    ------
+    InputError : not a synthetic dataset, or its scan cannot be reproduced to label it.
+    """
+    scan_path = Path(sequence.scan_paths[i])
+    path = dynamic_label_path(scan_path)
+    scan = sequence.scan(i)
+    body = np.load(path) if path.is_file() else _label_scan(scan_path, scan)
+    if body.shape != (len(scan),):
+        raise InputError(path, f"labels of shape {body.shape} for {len(scan)} scan points")
+    return body if instances else body >= 0
+
+
+def _label_scan(scan_path: Path, scan: np.ndarray) -> np.ndarray:
+    """Labels of one stored scan, computed by re-casting it (and saved when the config has moving objects)."""
+    root = scan_path.parents[3]  # root/sequences/00/velodyne/NNNNNN.bin
+    try:
+        config = SyntheticConfig.from_dict(read_ground_truth(root)["config"])
+    except (TypeError, KeyError) as exc:
+        raise InputError(root / "ground_truth.json", f"config not readable by this version ({exc})") from None
+    if not config.has_moving_objects:
+        return np.full(len(scan), -1, dtype=np.int16)
+    try:
+        frame = int(scan_path.stem)
+    except ValueError:
+        raise InputError(scan_path, "not a synthetic scan name (NNNNNN.bin)") from None
+    again, body = _drive_of(config).render_scan_with_labels(frame)
+    if again.shape != scan.shape or not np.array_equal(again, scan):
+        raise InputError(scan_path, "re-cast scan differs from the stored one: cannot label it "
+                                    "(delete the cached dataset to rebuild it)")
+    path = dynamic_label_path(scan_path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}-{os.getpid()}-{uuid.uuid4().hex[:8]}.npy")
+    np.save(tmp, body)
+    os.replace(tmp, path)
+    log.info("dynamic labels of %s built from the scene", scan_path)
+    return body
 
 
 def read_ground_truth(root: str | Path) -> dict:

@@ -13,6 +13,9 @@ Frames and coordinates
   blobs. Texture coordinates are interpolated with the barycentric coordinates of the ray hit, so
   a texture is a fixed function of the surface point: every view (camera, LiDAR, any frame) sees
   the same texture, and moving objects carry theirs along.
+* Moving bodies (:class:`MovingBody`) are rigid meshes placed at each cast's time; their triangles
+  follow the static ones in the ray-casting scene, so every hit knows whether (and which) moving
+  body it lies on (:attr:`Hits.body`): exact per-ray ground truth of dynamic points.
 
 Appearance
 ----------
@@ -68,6 +71,8 @@ KERB_WIDTH = 0.25
 KERB_HEIGHT = 0.15
 PAVEMENT_OUTER = 8.0
 GROUND_Z = -0.02  # the open ground sits just below the road, never coplanar with it
+CROSS_STREET_HALF_WIDTH = 4.0  # a cross street (``cross_streets`` of :func:`build_world`): 8 m of asphalt
+CROSS_STREET_LENGTH = 70.0  # how far a cross street reaches from the road edge, m
 
 _TABLE_SIZE = 64  # value-noise lattice period (cells) per octave; octaves get random offsets
 
@@ -445,6 +450,50 @@ class RoadPath:
         return T
 
 
+# --------------------------------------------------------------------------------------- speed profiles
+def profile_integral(knots: tuple[tuple[float, float], ...], t: float | np.ndarray) -> np.ndarray:
+    """Integral from 0 to ``t`` of a piecewise-linear speed factor (exact, vectorised).
+
+    Parameters
+    ----------
+    knots : ``((time_s, factor), ...)`` with strictly increasing times; the factor is interpolated
+        linearly between knots and held constant before the first and after the last one.
+    t : time(s) in seconds, scalar or (N,).
+
+    Returns
+    -------
+    (N,) or scalar float: seconds-at-factor-1 travelled by ``t``; multiply by a speed (m/s) to get
+    metres. Where the factor is 0 between two knots the result is exactly constant (a stop).
+    """
+    k = np.asarray(knots, dtype=float).reshape(-1, 2)
+    tk, fk = k[:, 0], k[:, 1]
+    g_k = np.concatenate([[0.0], np.cumsum(np.diff(tk) * (fk[:-1] + fk[1:]) / 2.0)])
+
+    def antiderivative(x: np.ndarray) -> np.ndarray:
+        j = np.clip(np.searchsorted(tk, x, side="right") - 1, 0, len(tk) - 1)
+        return g_k[j] + (x - tk[j]) * (fk[j] + np.interp(x, tk, fk)) / 2.0
+
+    x = np.asarray(t, dtype=float)
+    return antiderivative(x) - antiderivative(np.zeros(1))[0]
+
+
+def validate_speed_profile(knots) -> tuple[tuple[float, float], ...]:
+    """``knots`` as a tuple of ``(time_s, factor)`` floats; :class:`ValueError` unless the times are
+    finite and strictly increasing and the factors finite and >= 0."""
+    try:
+        out = tuple((float(a), float(b)) for a, b in knots)
+    except (TypeError, ValueError):
+        raise ValueError(f"a speed profile is a sequence of (time_s, factor) pairs, got {knots!r}") from None
+    arr = np.array(out, dtype=float).reshape(-1, 2)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"speed profile values must be finite, got {out}")
+    if np.any(np.diff(arr[:, 0]) <= 0):
+        raise ValueError(f"speed profile times must increase strictly, got {out}")
+    if np.any(arr[:, 1] < 0):
+        raise ValueError(f"speed profile factors must be >= 0, got {out}")
+    return out
+
+
 # --------------------------------------------------------------------------------------- meshes
 @dataclass
 class SurfaceObject:
@@ -501,13 +550,14 @@ def _icosphere(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
     for _ in range(subdivisions):
         cache: dict[tuple[int, int], int] = {}
 
+        # `mid` is called only within this iteration, so reading this iteration's `cache` is intended.
         def mid(a: int, b: int) -> int:
             key = (min(a, b), max(a, b))
-            if key not in cache:
+            if key not in cache:  # noqa: B023
                 m = verts[a] + verts[b]
                 verts.append(m / np.linalg.norm(m))
-                cache[key] = len(verts) - 1
-            return cache[key]
+                cache[key] = len(verts) - 1  # noqa: B023
+            return cache[key]  # noqa: B023
 
         new = []
         for a, b, c in faces:
@@ -542,6 +592,17 @@ class MeshBuilder:
         tc = V_local if T_tex_local is None else V_local @ T_tex_local[:3, :3].T + T_tex_local[:3, 3]
         self.add(V_world, F, tc, obj)
 
+    def mark(self) -> tuple[int, int]:
+        """A bookmark for :meth:`rollback`: ``(pieces, vertices)`` added so far."""
+        return len(self.vertices), self.n_vertices
+
+    def rollback(self, mark: tuple[int, int]) -> None:
+        """Drop every piece added after :meth:`mark` gave ``mark``."""
+        pieces, n_vertices = mark
+        for lst in (self.vertices, self.texcoords, self.triangles, self.tri_object):
+            del lst[pieces:]
+        self.n_vertices = n_vertices
+
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``(vertices (M, 3), triangles (K, 3), texcoords (M, 3), tri_object (K,))``."""
         if not self.vertices:
@@ -551,15 +612,54 @@ class MeshBuilder:
 
 
 @dataclass(frozen=True)
+class VehicleSpec:
+    """A moving vehicle to place in the world (see :func:`build_world`).
+
+    Attributes
+    ----------
+    kind : ``"car"`` (a random saloon, :meth:`_SceneAssembler.car_mesh`) or ``"truck"`` (a box
+        truck of ``size``).
+    s0, d0 : road coordinates (arc length, lateral offset to the left) of its centre at t = 0, m.
+    speed : m/s along ``heading`` (times the speed-profile factor).
+    heading : direction of travel relative to the road tangent, rad: 0 along +s, pi/2 across the
+        road towards +d (to the left), pi oncoming. The body faces its direction of travel.
+    speed_profile : ``((time_s, factor), ...)`` (:func:`profile_integral`); empty: constant speed.
+    size : ``(length, width, height)`` m of a truck (ignored for cars).
+    """
+
+    kind: str
+    s0: float
+    d0: float
+    speed: float
+    heading: float = 0.0
+    speed_profile: tuple[tuple[float, float], ...] = ()
+    size: tuple[float, float, float] = (10.0, 2.5, 3.5)
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("car", "truck"):
+            raise ValueError(f"vehicle kind must be 'car' or 'truck', got '{self.kind}'")
+        if self.speed_profile:
+            object.__setattr__(self, "speed_profile", validate_speed_profile(self.speed_profile))
+
+
+@dataclass(frozen=True)
 class MovingBody:
-    """A rigid body driving along the road: local mesh and motion ``s(t) = s0 + speed * t`` at offset ``d``.
+    """A rigid body moving in road coordinates: local mesh and a straight motion from ``(s0, d)``.
+
+    The body travels ``dist(t) = speed * t`` (or ``speed * profile_integral(speed_profile, t)``)
+    along ``heading``: ``s(t) = s0 + dist cos(heading)``, ``d(t) = d + dist sin(heading)``
+    (``heading = 0``: along the road at a fixed offset, the motion of the plain moving cars).
 
     Attributes
     ----------
     V_local : (M, 3) vertices in the body frame (x forward, y left, z up), metres.
     F : (K, 3) triangles; tc_local : (M, 3) texture coords; tri_object : (K,) object ids.
-    s0 : arc length at t = 0 (m); d : lateral offset (m); speed : m/s along +s (negative: oncoming,
-        the body then faces -s).
+    s0 : arc length at t = 0 (m); d : lateral offset at t = 0 (m); speed : m/s along ``heading``
+        (negative: backwards along it; for ``heading = 0`` that is oncoming, the body then faces -s).
+    heading : direction of travel relative to the road tangent at ``s0``, rad (pi/2: across the road,
+        towards +d); the body faces it.
+    speed_profile : ``((time_s, factor), ...)``; empty: constant ``speed``.
+    kind : ``"car"`` or ``"truck"`` (a label; the mesh is what counts).
     """
 
     V_local: np.ndarray
@@ -569,11 +669,30 @@ class MovingBody:
     s0: float
     d: float
     speed: float
+    heading: float = 0.0
+    speed_profile: tuple[tuple[float, float], ...] = ()
+    kind: str = "car"
+
+    def travelled(self, time_s: float | np.ndarray) -> float | np.ndarray:
+        """Signed distance travelled along ``heading`` by ``time_s``, m."""
+        if not self.speed_profile:
+            return self.speed * time_s
+        return self.speed * profile_integral(self.speed_profile, time_s)
+
+    @property
+    def bounds_local(self) -> np.ndarray:
+        """(2, 3) min and max corner of the body's axis-aligned box in its own frame, m."""
+        return np.stack([self.V_local.min(axis=0), self.V_local.max(axis=0)])
 
     def T_world_body(self, path: RoadPath, time_s: float) -> np.ndarray:
         """4x4 pose of the body at ``time_s`` seconds."""
-        yaw = np.pi if self.speed < 0 else 0.0
-        return path.frame(self.s0 + self.speed * time_s, self.d, 0.0, yaw)
+        dist = float(self.travelled(time_s))
+        yaw = (np.pi if self.speed < 0 else 0.0) + self.heading
+        if self.heading == 0.0:
+            return path.frame(self.s0 + dist, self.d, 0.0, yaw)
+        c, s = np.cos(self.heading), np.sin(self.heading)
+        c, s = (0.0 if abs(c) < 1e-12 else c), (0.0 if abs(s) < 1e-12 else s)  # exact for right angles
+        return path.frame(self.s0 + dist * c, self.d + dist * s, 0.0, yaw)
 
 
 @dataclass
@@ -585,6 +704,7 @@ class Hits:
     hit : (N,) bool. distance : (N,) metres along the unit ray. point : (N, 3) world.
     normal : (N, 3) unit world normal facing the ray origin. obj : (N,) object id (-1 for misses).
     tc : (N, 3) texture coordinates.
+    body : (N,) int index into ``World.moving`` of the moving body hit, -1 for static hits and misses.
     """
 
     hit: np.ndarray
@@ -593,6 +713,7 @@ class Hits:
     normal: np.ndarray
     obj: np.ndarray
     tc: np.ndarray
+    body: np.ndarray
 
 
 @dataclass
@@ -664,7 +785,18 @@ class World:
         w0 = 1.0 - uv[:, 0] - uv[:, 1]  # open3d: p = (1 - u - v) v0 + u v1 + v v2
         tex = w0[:, None] * tc[tri[:, 0]] + uv[:, :1] * tc[tri[:, 1]] + uv[:, 1:] * tc[tri[:, 2]]
         obj = np.where(hit, objs[prim], -1)
-        return Hits(hit, distance, point, normal, obj, tex)
+        n_static = len(self.F)
+        if self.moving:  # moving triangles follow the static ones, body after body (mesh_at)
+            ends = np.cumsum([len(b.F) for b in self.moving])
+            on_body = hit & (prim >= n_static)
+            body = np.where(on_body, np.searchsorted(ends, prim - n_static, side="right"), -1)
+        else:
+            body = np.full(len(hit), -1, dtype=np.int64)
+        return Hits(hit, distance, point, normal, obj, tex, body)
+
+    def moving_poses(self, time_s: float) -> np.ndarray:
+        """(K, 4, 4) ``T_world_body`` of every moving body at ``time_s`` (K = ``len(moving)``)."""
+        return np.array([b.T_world_body(self.path, time_s) for b in self.moving]).reshape(-1, 4, 4)
 
     # ------------------------------------------------------------------ appearance
     def _object_table(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -788,20 +920,35 @@ class _SceneAssembler:
         F = np.vstack([np.stack([a, a + m, a + m + 1], 1), np.stack([a, a + m + 1, a + 1], 1)])
         self.mesh.add(V, F, tc, obj)
 
-    def road(self, s_min: float, s_max: float, with_kerbs: bool) -> None:
+    def road(self, s_min: float, s_max: float, with_kerbs: bool, cross_streets: tuple[float, ...] = ()) -> None:
+        """The road from ``s_min`` to ``s_max``; with kerbs and pavements, cut open at the cross streets
+        (arc lengths of their centre lines), which are laid as asphalt strips at right angles."""
         asphalt = self.new_object(Material.ASPHALT)
         self.sweep(s_min, s_max, [(-ROAD_HALF_WIDTH, 0.0), (0.0, 0.0), (ROAD_HALF_WIDTH, 0.0)], asphalt)
-        if not with_kerbs:
-            return
-        kerb = self.new_object(Material.KERB)
-        pave = self.new_object(Material.PAVEMENT)
-        h, w, e = KERB_HEIGHT, ROAD_HALF_WIDTH + KERB_WIDTH, PAVEMENT_OUTER
-        for side in (1.0, -1.0):
-            r = ROAD_HALF_WIDTH
-            kerb_prof = [(side * r, 0.0), (side * r, h), (side * w, h)]
-            pave_prof = [(side * w, h), (side * e, h), (side * e, GROUND_Z)]
-            self.sweep(s_min, s_max, kerb_prof, kerb)
-            self.sweep(s_min, s_max, pave_prof, pave)
+        hw = CROSS_STREET_HALF_WIDTH
+        if with_kerbs:
+            kerb = self.new_object(Material.KERB)
+            pave = self.new_object(Material.PAVEMENT)
+            h, w, e = KERB_HEIGHT, ROAD_HALF_WIDTH + KERB_WIDTH, PAVEMENT_OUTER
+            pieces = _subtract_intervals(s_min, s_max, [(c - hw, c + hw) for c in cross_streets])
+            for side in (1.0, -1.0):
+                r = ROAD_HALF_WIDTH
+                kerb_prof = [(side * r, 0.0), (side * r, h), (side * w, h)]
+                pave_prof = [(side * w, h), (side * e, h), (side * e, GROUND_Z)]
+                for lo, hi in pieces:
+                    self.sweep(lo, hi, kerb_prof, kerb)
+                    self.sweep(lo, hi, pave_prof, pave)
+                    for cut in (lo, hi):  # close the kerb's cross-section where a cross street cuts it
+                        if any(abs(cut - (c + sgn * hw)) < 1e-9 for c in cross_streets for sgn in (1, -1)):
+                            d = np.array([r, r, e, e]) * side
+                            z = np.array([0.0, h, h, GROUND_Z])
+                            V = self.path.to_world(np.full(4, cut), d, z)
+                            tc = np.stack([np.full(4, cut), d, z], axis=1)
+                            self.mesh.add(V, np.array([[0, 1, 2], [0, 2, 3]]), tc, kerb)
+        for c in cross_streets:
+            for side in (1.0, -1.0):
+                prof = [(side * ROAD_HALF_WIDTH, 0.0), (side * (PAVEMENT_OUTER + CROSS_STREET_LENGTH), 0.0)]
+                self.sweep(c - hw, c + hw, prof, asphalt, step=2.0)
 
     def ground(self, s_min: float, s_max: float) -> None:
         grass = self.new_object(Material.GRASS)
@@ -950,6 +1097,37 @@ class _SceneAssembler:
         V, F, tc, tri_obj = mb.arrays()
         return V, F, tc, tri_obj
 
+    def truck_mesh(self, size: tuple[float, float, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """A box truck of ``(length, width, height)`` m in its body frame (x forward, z up, centred
+        in x and y, wheels on z = 0): cab, windscreen, cargo box, chassis, six wheels."""
+        rng = self.rng
+        L, W, H = (float(v) for v in size)
+        cab_l = min(2.3, 0.4 * L)
+        paint = self.new_object(Material.CAR_PAINT, _CAR_COLOURS[rng.integers(len(_CAR_COLOURS))],
+                                params=(L / 2, 0, 0, 0))
+        glass = self.new_object(Material.CAR_GLASS)
+        cargo = self.new_object(Material.METAL)
+        rubber = self.new_object(Material.RUBBER)
+        wheel_r = min(0.5, 0.15 * H)
+        mb = MeshBuilder()
+        cab_h = min(H, max(2.0, 0.8 * H))
+        V, F = _box_mesh(np.array([cab_l, W, cab_h - wheel_r]), np.array([L / 2 - cab_l, -W / 2, wheel_r]))
+        mb.add(V, F, V.copy(), paint)
+        V, F = _box_mesh(np.array([0.02, W - 0.3, 0.35 * cab_h]), np.array([L / 2, -(W - 0.3) / 2, 0.6 * cab_h]))
+        mb.add(V, F, V.copy(), glass)
+        z0 = 2.0 * wheel_r  # cargo box above the wheels
+        V, F = _box_mesh(np.array([L - cab_l - 0.1, W, H - z0]), np.array([-L / 2, -W / 2, z0]))
+        mb.add(V, F, V.copy(), cargo)
+        V, F = _box_mesh(np.array([L - cab_l - 0.4, W - 0.5, z0 - wheel_r]), np.array([-L / 2 + 0.3, -(W - 0.5) / 2, wheel_r]))
+        mb.add(V, F, V.copy(), cargo)
+        Vw, Fw = _cylinder_mesh(wheel_r, 0.35, segments=14)
+        Rx = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], float)  # cylinder axis z -> -y: y in [-0.35, 0]
+        for xs in (L / 2 - cab_l / 2, -L / 2 + 1.0 + wheel_r, -L / 2 + 1.1 + 3.0 * wheel_r):
+            for ys in (W / 2 - 0.33, -W / 2):
+                Vl = Vw @ Rx.T
+                mb.add(Vl + [xs, ys + 0.35, wheel_r], Fw, Vl.copy(), rubber)
+        return mb.arrays()
+
     def parked_car(self, s: float, d: float) -> None:
         V, F, tc, tri_obj = self.car_mesh()
         yaw = np.pi * (d > 0) + self.rng.uniform(-0.05, 0.05)
@@ -961,6 +1139,23 @@ class _SceneAssembler:
         self.mesh.triangles.append(F + n0)
         self.mesh.tri_object.append(tri_obj)
         self.mesh.n_vertices += len(V_world)
+
+
+def _subtract_intervals(lo: float, hi: float, cuts: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    """``[lo, hi]`` minus the union of ``cuts`` (``(a, b)`` each), as sorted ``(lo, hi)`` pieces."""
+    pieces = [(lo, hi)]
+    for a, b in sorted(cuts):
+        out = []
+        for p, q in pieces:
+            if b <= p or a >= q:
+                out.append((p, q))
+                continue
+            if a > p:
+                out.append((p, a))
+            if b < q:
+                out.append((b, q))
+        pieces = out
+    return pieces
 
 
 def _translate(t) -> np.ndarray:
@@ -983,6 +1178,8 @@ def build_world(
     kind: str = "street",
     ego_s_range: tuple[float, float] = (0.0, 0.0),
     moving_cars: tuple[tuple[float, float, float], ...] = (),
+    vehicles: tuple[VehicleSpec, ...] = (),
+    cross_streets: tuple[float, ...] = (),
 ) -> World:
     """Build the world along ``path`` between arc lengths ``s_min`` and ``s_max`` (m).
 
@@ -992,16 +1189,29 @@ def build_world(
     kind : ``"street"`` (kerbs, pavements, facades, poles, signs, trees, parked cars, crates) or
         ``"open_road"`` (flat road in open grass, a few sparse poles: few vertical structures).
     ego_s_range : arc-length span the ego drives (the zebra crossing goes just beyond it).
-    moving_cars : ``(s0, d, speed)`` per moving car.
+    moving_cars : ``(s0, d, speed)`` per moving car (along the road; :class:`MovingBody`).
+    vehicles : further moving vehicles (:class:`VehicleSpec`), placed after ``moving_cars`` in
+        ``World.moving``.
+    cross_streets : arc lengths (m) of cross streets: 8 m wide asphalt strips at right angles to
+        the road, with the kerbs cut open and no buildings, hedges, furniture or parked cars in
+        them (everything else is drawn as without them: the rest of the layout stays the same).
     """
     if kind not in ("street", "open_road"):
         raise ValueError(f"unknown scene kind '{kind}' (use 'street' or 'open_road')")
     rng = np.random.default_rng([int(seed), 1])
     asm = _SceneAssembler(path, rng)
     street = kind == "street"
-    asm.road(s_min, s_max, with_kerbs=street)
+    asm.road(s_min, s_max, with_kerbs=street, cross_streets=tuple(cross_streets))
     asm.ground(s_min, s_max)
     zebra_s = ego_s_range[1] + 14.0
+
+    def clear_cross_streets(mark: tuple[int, int], lo: float, hi: float) -> None:
+        """Drop what was added since ``mark`` if its arc-length extent ``[lo, hi]`` reaches into a cross
+        street (it was drawn anyway, so the random numbers of everything after stay the same)."""
+        if any(lo < c + CROSS_STREET_HALF_WIDTH + 0.5 and hi > c - CROSS_STREET_HALF_WIDTH - 0.5
+               for c in cross_streets):
+            asm.mesh.rollback(mark)
+
     if street:
         for side in (1.0, -1.0):
             s = s_min + rng.uniform(0.0, 4.0)
@@ -1009,15 +1219,20 @@ def build_world(
                 width = rng.uniform(7.0, 16.0)
                 if rng.random() < 0.3:  # a gap between buildings, with a hedge in it
                     gap = rng.uniform(3.0, 7.0)
+                    mark = asm.mesh.mark()
                     asm.hedge(s + 0.5, side * (PAVEMENT_OUTER + 1.2), gap - 1.0)
+                    clear_cross_streets(mark, s + 0.5, s + gap - 0.5)
                     s += gap
+                mark = asm.mesh.mark()
                 asm.building(s, side, width, rng.uniform(8.0, 12.0), rng.uniform(6.0, 19.0), rng.uniform(0.0, 0.8))
+                clear_cross_streets(mark, s - 0.1, s + width + 0.1)
                 s += width + rng.uniform(0.0, 0.3)
             # pavement furniture: lamps, signs, trees, crates
             s = s_min + rng.uniform(0.0, 6.0)
             while s < s_max:
                 r = rng.random()
                 d = side * rng.uniform(5.8, 6.3)
+                mark = asm.mesh.mark()
                 if r < 0.35:
                     asm.pole(s, d, rng.uniform(5.0, 7.0), with_sign=False, sign_kind=0)
                 elif r < 0.55:
@@ -1026,23 +1241,32 @@ def build_world(
                     asm.tree(s, side * rng.uniform(6.3, 7.2))
                 else:
                     asm.crate(s, side * rng.uniform(6.0, 7.5))
+                clear_cross_streets(mark, s - 2.5, s + 2.5)  # tree crowns reach 2.2 m
                 s += rng.uniform(6.0, 13.0)
             # parked cars in the parking strip
             s = s_min + rng.uniform(0.0, 5.0)
             while s < s_max:
                 if rng.random() < 0.55:
+                    mark = asm.mesh.mark()
                     asm.parked_car(s, side * rng.uniform(4.1, 4.4))
+                    clear_cross_streets(mark, s - 2.5, s + 2.5)
                 s += rng.uniform(5.5, 8.0)
     else:
         s = s_min + rng.uniform(0.0, 10.0)
         while s < s_max:
+            mark = asm.mesh.mark()
             asm.pole(s, -rng.uniform(6.0, 7.0), rng.uniform(4.0, 6.0), with_sign=rng.random() < 0.3,
                      sign_kind=int(rng.integers(2)))
+            clear_cross_streets(mark, s - 0.5, s + 0.5)
             s += rng.uniform(35.0, 50.0)
     moving = []
     for s0, d, speed in moving_cars:
         V, F, tc, tri_obj = asm.car_mesh()
         moving.append(MovingBody(V, F, tc, tri_obj, float(s0), float(d), float(speed)))
+    for spec in vehicles:
+        V, F, tc, tri_obj = asm.car_mesh() if spec.kind == "car" else asm.truck_mesh(spec.size)
+        moving.append(MovingBody(V, F, tc, tri_obj, float(spec.s0), float(spec.d0), float(spec.speed),
+                                 heading=float(spec.heading), speed_profile=spec.speed_profile, kind=spec.kind))
     V, F, tc, tri_obj = asm.mesh.arrays()
     log.debug("world: %d static triangles, %d objects, %d moving bodies", len(F), len(asm.objects), len(moving))
     return World(path, V, F, tc, tri_obj, asm.objects, moving, NoiseField(int(seed)), zebra_s)
