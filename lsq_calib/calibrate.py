@@ -29,6 +29,7 @@ from .features import (
     canny_edges,
     contour_window_px,
     distance_field,
+    edge_distance_px,
     edge_support,
     lidar_edge_points,
     points_in_view,
@@ -36,6 +37,7 @@ from .features import (
 )
 from .findings import Finding, FindingKind
 from .geometry import rotation_angle_deg, se3_inverse
+from .keyframes import Excitation, select_keyframes
 from .metrics import CalibrationError, calibration_error
 from .observability import GeometricSupport, extrinsic_information, geometric_support
 from .proxy import GaussianProxy, build_proxy
@@ -68,6 +70,7 @@ from .schedule import (
     build_schedule,
 )
 from .solver import ParameterBlock, SolveResult, SolverOptions, Term, solve
+from .verdict import DEFAULT_START_UNCERTAINTY, StartUncertainty, Verdict, beyond_start, edges_worse, judge
 
 __all__ = ["CalibrationConfig", "CalibrationResult", "StageRecord", "calibrate"]
 
@@ -81,6 +84,9 @@ RENDERED_PHOTOMETRIC_PIXELS = 3000
 RENDERED_TILE_PX = 32
 #: weight of the exposure gauge (holds one frame's exposure at gain 1, bias 0)
 EXPOSURE_GAUGE_WEIGHT = 1e3
+#: keyframe motion: a turn of 1 deg counts as a move of this many metres (a 0.1 m move and a
+#: 1 deg turn shift the image of a point 5.7 m away alike)
+KEYFRAME_M_PER_DEG = 0.1
 #: fewest Gaussians photo-consistency needs, and fewest LiDAR depth samples over the frames
 MIN_OBSERVED_GAUSSIANS, MIN_DEPTH_SAMPLES = 50, 100
 
@@ -127,8 +133,10 @@ class CalibrationResult:
     pose_source : where the LiDAR poses came from.
     error, error_init : errors against the ground truth (when the dataset has one).
     findings : what the user must know about this result, typed, with their figures.
-    decisions : what the run decided from the data (contour window, edge term, pyramid scales),
-        apart from what ``config`` asked for.
+    verdict : ``calibrated``, ``poorly_constrained`` or ``failed``, with its reasons
+        (:mod:`lsq_calib.verdict`); ``status`` is its status.
+    decisions : what the run decided from the data (keyframes and their excitation, contour
+        window, edge term, pyramid scales), apart from what ``config`` asked for.
     timings_s : wall time per phase, s.
     n_gaussians : size of the proxy.
     config : the configuration passed in.
@@ -151,6 +159,7 @@ class CalibrationResult:
     error: CalibrationError | None
     error_init: CalibrationError | None
     findings: tuple[Finding, ...]
+    verdict: Verdict
     decisions: dict[str, Any]
     timings_s: dict[str, float]
     n_gaussians: int
@@ -161,6 +170,11 @@ class CalibrationResult:
     def warnings(self) -> tuple[str, ...]:
         """The findings' messages, in order."""
         return tuple(f.message for f in self.findings)
+
+    @property
+    def status(self) -> str:
+        """``"calibrated"``, ``"poorly_constrained"`` or ``"failed"``."""
+        return self.verdict.status.value
 
 
 # ------------------------------------------------------------------------------ frame data
@@ -180,11 +194,6 @@ def _extrinsic_delta(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
     return d.rotation_deg, d.translation_m
 
 
-def select_frames(n: int, max_frames: int) -> np.ndarray:
-    """Indices of at most ``max_frames`` frames evenly spread over ``n``."""
-    return np.unique(np.linspace(0, n - 1, min(n, max_frames)).round().astype(int))
-
-
 @dataclass(frozen=True)
 class FrameData:
     """What the residuals read, at full resolution.
@@ -197,8 +206,10 @@ class FrameData:
     grays : frame -> (H, W) float32 grey image in [0, 1].
     scans : frame -> (M, 3+) scan in the LiDAR frame.
     map_world : (G, 3) the accumulated static map (the proxy's centres), m.
-    edges : frame -> (edge points (P, 3+) LiDAR frame, (H, W) bool image edges); empty when the
-        edge term is off.
+    edges : frame -> (edge points (P, 3+) LiDAR frame, (H, W) bool image edges), for the edge
+        term and for the verdict's edge distance.
+    edge_term : whether the edge term is used (asked for, and enough structures in view).
+    excitation : the motion the keyframes span (:func:`lsq_calib.keyframes.select_keyframes`).
     """
 
     camera: Camera
@@ -208,6 +219,8 @@ class FrameData:
     scans: dict[int, np.ndarray]
     map_world: np.ndarray
     edges: dict[int, tuple[np.ndarray, np.ndarray]]
+    edge_term: bool
+    excitation: Excitation
 
 
 class LevelData:
@@ -295,7 +308,7 @@ def level_terms(level: LevelData, proxy: GaussianProxy, config: CalibrationConfi
     max_px = img.edge_max_px * widen
     frames = []
     for t, (points, image_edges) in ((int(t), level.data.edges[int(t)]) for t in level.frames
-                                     if int(t) in level.data.edges):
+                                     if level.data.edge_term and int(t) in level.data.edges):
         points = points_in_view(level.data.camera, T_cam_lidar, points, margin=0.0)
         if len(points):
             frames.append(EdgeFrame(t, points, distance_field(image_edges, max_px, smooth_sigma=widen),
@@ -349,6 +362,7 @@ class RunState:
     last_image_result: SolveResult | None = None
     last_image_terms: list[Term] = field(default_factory=list)
     converged: bool = False
+    undone: list[Finding] = field(default_factory=list)
 
     @property
     def T_cam_lidar(self) -> np.ndarray:
@@ -364,6 +378,8 @@ class StageContext:
     priority: np.ndarray
     contour_window: int
     T_cam_lidar_gt: np.ndarray | None
+    T_cam_lidar_init: np.ndarray
+    start: StartUncertainty
 
 
 def stage_rng(seed: int, level: int, rnd: int, stage: int) -> np.random.Generator:
@@ -401,6 +417,7 @@ def run_stage(stage: Stage, index: int, level: LevelData, fixed: dict[str, Term]
     if not terms:
         return False
     T_before = state.T_cam_lidar
+    blocks_before, last_image_before = state.blocks, (state.last_image_result, state.last_image_terms)
     if stage.rotation_only:
         terms = [replace(term, block=TangentColumns(term.block, EXTRINSIC, slice(3, 6))) for term in terms]
         rotating = {**state.blocks, EXTRINSIC: ParameterBlock.se3_rotation(EXTRINSIC, T_before)}
@@ -412,10 +429,35 @@ def run_stage(stage: Stage, index: int, level: LevelData, fixed: dict[str, Term]
         if EXTRINSIC in stage.blocks and image_terms:
             state.last_image_result, state.last_image_terms = res, image_terms
     state.records.append(_record(stage.name, level.scale, rnd, res, T_before, state.T_cam_lidar))
+    if EXTRINSIC in stage.blocks:
+        _undo_if_walked_off(stage, level, rnd, state, ctx, blocks_before, last_image_before)
     if EXTRINSIC in stage.blocks and ctx.T_cam_lidar_gt is not None:
         err = calibration_error(state.T_cam_lidar, ctx.T_cam_lidar_gt)
         log.info("error against the ground truth: E_r %.4f deg, E_t %.4f m", err.rotation_deg, err.translation_m)
     return True
+
+
+def _undo_if_walked_off(stage: Stage, level: LevelData, rnd: int, state: RunState, ctx: StageContext,
+                        blocks_before: dict[str, ParameterBlock],
+                        last_image_before: tuple[SolveResult | None, list[Term]]) -> None:
+    """Undo a stage that took the extrinsic beyond the start's stated uncertainty (a correct
+    answer lies within it), and record that: the basin guard of every stage."""
+    moved_deg, moved_m = _extrinsic_delta(ctx.T_cam_lidar_init, state.T_cam_lidar)
+    if not beyond_start(moved_deg, moved_m, ctx.start):
+        return
+    finest = level.scale == max(ctx.config.schedule.pyramid_scales)
+    kind = FindingKind.WALKED_OFF if finest else FindingKind.STAGE_UNDONE
+    message = (f"the {stage.name} stage (scale {level.scale:g}, round {rnd + 1}) took the extrinsic "
+               f"{moved_deg:.2f} deg / {moved_m:.3f} m from the start, beyond its stated uncertainty of "
+               f"{ctx.start.rotation_deg:g} deg / {ctx.start.translation_m:g} m: undone"
+               + ("; at the finest level the image terms pull the extrinsic off" if finest else ""))
+    log.warning("%s", message)
+    state.undone.append(Finding(kind, message, {"stage": stage.name, "level": level.scale, "round": rnd,
+                                                "moved_deg": moved_deg, "moved_m": moved_m,
+                                                "start_rotation_deg": ctx.start.rotation_deg,
+                                                "start_translation_m": ctx.start.translation_m}))
+    state.blocks = blocks_before
+    state.last_image_result, state.last_image_terms = last_image_before
 
 
 def run_schedule(schedule: tuple[Level, ...], data: FrameData, state: RunState, ctx: StageContext,
@@ -463,21 +505,26 @@ def _inputs(sequence: Sequence, T_cam_lidar_init: np.ndarray | None) -> tuple[np
 
 def load_frame_data(sequence: Sequence, T_world_lidar: np.ndarray, proxy: GaussianProxy,
                     config: CalibrationConfig) -> FrameData:
-    """Frames, grey images, scans and (when asked for) edge features at full resolution."""
-    frames = select_frames(len(sequence), config.schedule.max_frames)
+    """Keyframes chosen by motion, their grey images, scans and edge features at full resolution."""
+    s = config.schedule
+    excitation = select_keyframes(T_world_lidar, s.max_frames, s.keyframe_min_motion_m,
+                                  s.keyframe_min_motion_m / KEYFRAME_M_PER_DEG)
+    frames = np.asarray(excitation.frames, dtype=int)
+    log.info("keyframes: %d of %d frames (%s), path %.1f m, rotation range %.1f deg", len(frames), len(sequence),
+             excitation.selection, excitation.path_length_m, excitation.rotation_range_deg)
     grays = {int(i): _gray(sequence.image(int(i))) for i in frames}
     scans = {int(i): sequence.scan(int(i)) for i in frames}
     # the scans' depth edges and the images' Canny edges, both at full resolution
-    edges = ({t: (lidar_edge_points(scans[t]), canny_edges(grays[t])) for t in scans}
-             if config.image.edges_on else {})
-    return FrameData(sequence.camera, T_world_lidar, frames, grays, scans, proxy.means, edges)
+    edges = {t: (lidar_edge_points(scans[t]), canny_edges(grays[t])) for t in scans}
+    return FrameData(sequence.camera, T_world_lidar, frames, grays, scans, proxy.means, edges,
+                     config.image.edges_on, excitation)
 
 
 def decide_edge_term(data: FrameData, T_init: np.ndarray, config: CalibrationConfig) -> tuple[FrameData, Finding | None, dict]:
     """Switch the edge term off when its edges in view lie in fewer than ``image.edge_min_cells``
     world cells: the points of one structure are one correlated group, and a term fed by a
     couple of poles pulled the extrinsic 0.9 deg in one round while claiming millimetres."""
-    if not data.edges:
+    if not data.edge_term:
         return data, None, {"edge_term": False}
     cell_m, min_cells = config.covariance.cell_m, config.image.edge_min_cells
     n_points, n_cells = edge_support(data.camera, T_init, data.T_world_lidar,
@@ -492,7 +539,7 @@ def decide_edge_term(data: FrameData, T_init: np.ndarray, config: CalibrationCon
                       "photo-consistency alone, edge-only levels skipped",
                       {"cells": n_cells, "min_cells": min_cells, "points": n_points})
     log.warning("%s", finding.message)
-    return replace(data, edges={}), finding, decision
+    return replace(data, edge_term=False), finding, decision
 
 
 def calibrate(
@@ -500,8 +547,9 @@ def calibrate(
     config: CalibrationConfig = CalibrationConfig(),
     T_cam_lidar_init: np.ndarray | None = None,
     progress: ProgressCallback | None = None,
+    start_uncertainty: StartUncertainty | None = None,
 ) -> CalibrationResult:
-    """Estimate ``T_cam_lidar`` of a sequence, with its 6x6 covariance and findings.
+    """Estimate ``T_cam_lidar`` of a sequence, with its 6x6 covariance, findings and verdict.
 
     Parameters
     ----------
@@ -511,6 +559,9 @@ def calibrate(
     config : :class:`~lsq_calib.config.CalibrationConfig`.
     T_cam_lidar_init : (4, 4) initial extrinsic; default the dataset's own initial guess.
     progress : called with a short text before each stage (for progress bars).
+    start_uncertainty : how far ``T_cam_lidar_init`` may be from the truth (default
+        :data:`lsq_calib.verdict.DEFAULT_START_UNCERTAINTY`); a stage that takes the extrinsic
+        beyond it is undone, and at the finest level that fails the result.
 
     Raises
     ------
@@ -534,9 +585,10 @@ def calibrate(
     t = time.perf_counter()
     data, edge_finding, decisions = decide_edge_term(load_frame_data(sequence, T_world_lidar, proxy, config),
                                                      T_init, config)
-    schedule = build_schedule(config, edge_term=bool(data.edges))
+    schedule = build_schedule(config, edge_term=data.edge_term)
     decisions.update(contour_window_px=window, map_thickness_m=thickness,
-                     pyramid_scales=[level.scale for level in schedule], frames=[int(f) for f in data.frames])
+                     pyramid_scales=[level.scale for level in schedule], frames=[int(f) for f in data.frames],
+                     excitation=data.excitation.as_dict())
     timings["data"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -545,18 +597,37 @@ def calibrate(
     # one uniform key per Gaussian for the weighted draws of observations: the selection then
     # changes between rounds only where visibility or image gradients change
     priority = np.random.default_rng(config.seed).uniform(1e-12, 1.0, size=len(proxy.means))
-    ctx = StageContext(config, proxy, priority, window, sequence.T_cam_lidar_gt)
+    start = start_uncertainty or DEFAULT_START_UNCERTAINTY
+    ctx = StageContext(config, proxy, priority, window, sequence.T_cam_lidar_gt, T_init, start)
     state = run_schedule(schedule, data, RunState(blocks), ctx, say)
     timings["optimisation"] = time.perf_counter() - t
 
     t = time.perf_counter()
     uncertainty = _uncertainty(state, config)
     timings["covariance"] = time.perf_counter() - t
-    timings["total"] = time.perf_counter() - t_start
-    findings = ([edge_finding] if edge_finding else []) + uncertainty.findings
-    if not state.converged:
+    findings = ([edge_finding] if edge_finding else []) + state.undone + uncertainty.findings
+    if not state.converged and state.records:
         findings.append(_not_converged(state.records[-1], config))
-    return _result(sequence, config, state, proxy, uncertainty, T_init, tuple(findings), decisions, timings)
+    verdict = _verdict(data, T_init, state.T_cam_lidar, start, findings)
+    timings["total"] = time.perf_counter() - t_start
+    log.info("verdict: %s%s", verdict.status.value, "".join(f"; {r}" for r in verdict.reasons))
+    return _result(sequence, config, state, proxy, uncertainty, T_init, tuple(findings), verdict, decisions, timings)
+
+
+def _verdict(data: FrameData, T_init: np.ndarray, T_final: np.ndarray, start: StartUncertainty,
+             findings: list[Finding]) -> Verdict:
+    """The verdict from the findings and the edge distance at the start and the end (appends
+    its own findings to ``findings``)."""
+    edge_init = edge_distance_px(data.camera, T_init, data.edges)
+    edge_final = edge_distance_px(data.camera, T_final, data.edges)
+    worse = edges_worse(edge_init, edge_final)
+    if worse is not None:
+        findings.append(worse)
+    moved_deg, moved_m = _extrinsic_delta(T_init, T_final)
+    checks = {"edge_init_px": edge_init, "edge_final_px": edge_final, "moved_deg": moved_deg, "moved_m": moved_m,
+              "start_rotation_deg": start.rotation_deg, "start_translation_m": start.translation_m,
+              "path_length_m": data.excitation.path_length_m, "rotation_range_deg": data.excitation.rotation_range_deg}
+    return judge(findings, checks)
 
 
 # ------------------------------------------------------------------------------ uncertainty
@@ -577,7 +648,10 @@ def _uncertainty(state: RunState, config: CalibrationConfig) -> Uncertainty:
     and the geometric-support check."""
     result, terms = state.last_image_result, state.last_image_terms
     if result is None:
-        raise DegenerateError("no stage fitted the extrinsic to image terms: the schedule has no full level")
+        reason = ("every image stage was undone" if state.undone
+                  else "no stage fitted the extrinsic to image terms: the schedule has no full level")
+        return Uncertainty(np.full((6, 6), np.nan), "none", None, np.full(6, np.nan), None,
+                           [Finding(FindingKind.NO_COVARIANCE, f"no covariance: {reason}", {"reason": reason})])
     if result.information.H is None or result.information.jacobian is None:
         # matrix-free solves keep no information matrix: linearise the image terms once more,
         # geometry fixed, for the covariance of the extrinsic given the geometry
@@ -658,7 +732,8 @@ def _not_converged(last: StageRecord, config: CalibrationConfig) -> Finding:
 
 
 def _result(sequence: Sequence, config: CalibrationConfig, state: RunState, proxy: GaussianProxy,
-            uncertainty: Uncertainty, T_init: np.ndarray, findings: tuple[Finding, ...], decisions: dict[str, Any],
+            uncertainty: Uncertainty, T_init: np.ndarray, findings: tuple[Finding, ...], verdict: Verdict,
+            decisions: dict[str, Any],
             timings: dict[str, float]) -> CalibrationResult:
     T_est = state.T_cam_lidar
     gt = sequence.T_cam_lidar_gt
@@ -681,6 +756,7 @@ def _result(sequence: Sequence, config: CalibrationConfig, state: RunState, prox
         error=None if gt is None else calibration_error(T_est, gt),
         error_init=None if gt is None else calibration_error(T_init, gt),
         findings=findings,
+        verdict=verdict,
         decisions=decisions,
         timings_s=timings,
         n_gaussians=len(proxy.means),

@@ -4,9 +4,9 @@
 (:func:`lsq_calib.eval.main`).
 
 Exit codes: 0 success, 1 other lsq_calib error, 2 bad input file/folder, 3 bad option or
-configuration, 4 degenerate data, or a result flagged by its findings (a direction the data
-leave unobserved or poorly constrained, :func:`lsq_calib.findings.exit_code`; the result files
-are written first), 5 optimisation diverged, 130 interrupted.
+configuration, 4 degenerate data, or a ``poorly_constrained`` result (a direction the data leave
+unobserved or poorly constrained; the result files are written first), 5 optimisation diverged,
+6 a ``failed`` result (:mod:`lsq_calib.verdict`; files written first), 130 interrupted.
 """
 from __future__ import annotations
 
@@ -24,9 +24,11 @@ if TYPE_CHECKING:
     from .pipeline import RunConfig
 
 EXIT_CODES_HELP = (
-    "exit codes: 0 ok, 1 other error, 2 bad input file or folder, 3 bad option, "
-    "4 degenerate data, or a result flagged by its findings: an unobserved or poorly constrained "
-    "direction (the result files are written first), 5 diverged, 130 interrupted. "
+    "exit codes: 0 calibrated, 1 other error, 2 bad input file or folder, 3 bad option, "
+    "4 degenerate data, or a poorly_constrained result: an unobserved or poorly constrained "
+    "direction (the result files are written first), 5 diverged, 6 a failed result: the run walked "
+    "off, the edges ended worse than they started, or the starts disagree (files written first), "
+    "130 interrupted. "
     "The evaluation harness: lsq-calib eval --help."
 )
 
@@ -68,6 +70,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera", default=None, choices=["cam0", "cam1", "cam2", "cam3"],
                    help="camera to calibrate: KITTI cam2 (default) or cam3; KITTI-360 cam0 (default, left) or cam1")
     p.add_argument("--init", default="auto", help=INIT_HELP)
+    p.add_argument("--init-uncertainty", default=None, metavar="DEG,M",
+                   help="how far the start may be from the truth; a stage that takes the extrinsic farther is "
+                   "undone, and a run that needs it at the finest level is failed (default: DEG,M of "
+                   "--init perturb:DEG,M; 10,1.5 for the axis-aligned guess; 5,0.5 for a file)")
+    p.add_argument("--starts", type=int, default=1, metavar="N",
+                   help="run N starts (the given one and N-1 drawn at half the start's uncertainty around it), "
+                   "report their spread and return the consensus; starts that disagree fail the result")
     p.add_argument("--synthetic", default="default", choices=sorted(PRESETS),
                    help="preset of the built-in synthetic scene (with --dataset synthetic)")
     p.add_argument(
@@ -133,8 +142,13 @@ def run_config_from_args(args: argparse.Namespace) -> RunConfig:
     from .ablations import parse_ablations, with_ablations
     from .config_file import merge_config_file
     from .datasets.synthetic import PRESETS
+    from .errors import ConfigError
+    from .initial import start_uncertainty
     from .pipeline import RunConfig
 
+    if args.starts < 1:
+        raise ConfigError(f"--starts must be >= 1, got {args.starts}")
+    start_uncertainty(args.init, args.init_uncertainty)  # checked before anything runs
     config = RunConfig(
         synthetic=PRESETS[args.synthetic],
         dataset=args.dataset or "synthetic",
@@ -145,6 +159,8 @@ def run_config_from_args(args: argparse.Namespace) -> RunConfig:
         camera=args.camera or ("cam0" if args.dataset == "kitti360" else "cam2"),
         drive=args.drive,
         init=args.init,
+        init_uncertainty=args.init_uncertainty,
+        starts=args.starts,
         seed=args.seed,
         out=args.out,
         force=args.force,
@@ -157,7 +173,6 @@ def run_config_from_args(args: argparse.Namespace) -> RunConfig:
 
 def _main(args: argparse.Namespace, show_progress: bool) -> int:
     """:func:`main` after parsing, inside the command's logging."""
-    from .findings import exit_code
     from .pipeline import run
 
     if args.dataset is None:
@@ -175,8 +190,8 @@ def _main(args: argparse.Namespace, show_progress: bool) -> int:
         print("lsq-calib: interrupted", file=sys.stderr)
         return 130
     print(summary.table())
-    code = exit_code(summary.result.findings)
-    if code:
+    code = summary.result.verdict.exit_code
+    if code and summary.problems:
         first, more = summary.problems[0].message, len(summary.problems) - 1
         also = f"; {more} more in result.json" if more else ""
         print(f"lsq-calib: error: {first} (results written to {summary.out_dir}{also})", file=sys.stderr)

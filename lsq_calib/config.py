@@ -42,7 +42,11 @@ class ScheduleConfig:
     edges_only_below_scale : levels coarser than this (and not the finest) only turn the
         extrinsic about the camera centre to fit the edge term (0: none).
     max_rounds : geometry / image alternations per level.
-    max_frames : frames that contribute residuals, evenly spread over the sequence.
+    max_frames : frames that contribute residuals: keyframes spread evenly along the motion
+        (:func:`lsq_calib.keyframes.select_keyframes`).
+    keyframe_min_motion_m : a frame is a keyframe candidate only when the LiDAR moved at least
+        this far, or turned at least ten times this many degrees, since the last one, m (a
+        stop adds no copies; a crawl spaces its keyframes along the path).
     geometry_iterations, image_iterations : LM iterations of one geometry stage and of one
         appearance + extrinsic (or edges-only) stage.
     geometry_refit_deg : a geometry stage runs again only when the extrinsic rotation moved more
@@ -59,6 +63,7 @@ class ScheduleConfig:
     edges_only_below_scale: float = 0.5
     max_rounds: int = 3
     max_frames: int = 20
+    keyframe_min_motion_m: float = 0.1
     geometry_iterations: int = 3
     image_iterations: int = 30
     geometry_refit_deg: float = 0.05
@@ -77,6 +82,8 @@ class ScheduleConfig:
         _check("schedule", "max_frames", _count(self.max_frames, 2), "an integer >= 2", self.max_frames)
         for name in ("geometry_iterations", "image_iterations", "joint_iterations"):
             _check("schedule", name, _count(getattr(self, name), 0), "an integer >= 0", getattr(self, name))
+        _check("schedule", "keyframe_min_motion_m", _finite(self.keyframe_min_motion_m)
+               and self.keyframe_min_motion_m >= 0, "a number >= 0", self.keyframe_min_motion_m)
         for name in ("geometry_refit_deg", "tol_rotation_deg", "tol_translation_m"):
             _check("schedule", name, _finite(getattr(self, name)), "a finite number", getattr(self, name))
         _check("schedule", "decoupled", isinstance(self.decoupled, bool), "true or false", self.decoupled)

@@ -1,13 +1,14 @@
 """Typed findings of a calibration: what the user must know about a result, with its data.
 
 A :class:`Finding` has a :class:`FindingKind`, a one-line message for people and a mapping of
-the figures behind it. The CLI maps kinds to exit codes (:func:`exit_code`); nothing matches text.
+the figures behind it. The verdict (:mod:`lsq_calib.verdict`) reads kinds, never text.
 """
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Any, Iterable
+from typing import Any
 
 
 class FindingKind(str, Enum):
@@ -24,14 +25,19 @@ class FindingKind(str, Enum):
     EDGE_TERM_OFF = "edge_term_off"
     #: the last level ended by its round cap; data: last-round move (deg, m), tolerances
     NOT_CONVERGED = "not_converged"
+    #: a stage of a coarse level took the extrinsic beyond the start's stated uncertainty and
+    #: was undone; data: stage, level, round, move from the start (deg, m), the uncertainty
+    STAGE_UNDONE = "stage_undone"
+    #: the same at the finest level: the image terms pull the extrinsic off (the result fails)
+    WALKED_OFF = "walked_off"
+    #: the LiDAR-to-image edge distance ended worse than it started; data: both distances, px
+    EDGES_WORSE = "edges_worse"
+    #: runs from several starts ended apart; data: spread (deg, m), the agreement thresholds
+    STARTS_DISAGREE = "starts_disagree"
 
 
-#: kinds that make a result unfit to use as it is: the CLI ends with :data:`FLAGGED_EXIT_CODE`
+#: kinds that make a result poorly constrained (:mod:`lsq_calib.verdict`)
 FLAGGING_KINDS: frozenset[FindingKind] = frozenset({FindingKind.UNOBSERVED_DIRECTION, FindingKind.POORLY_CONSTRAINED})
-
-#: exit code of a run whose result files are written but whose result is flagged
-FLAGGED_EXIT_CODE = 4
-
 
 @dataclass(frozen=True)
 class Finding:
@@ -48,8 +54,3 @@ class Finding:
 def flagging(findings: Iterable[Finding]) -> list[Finding]:
     """The findings that flag a result (in order)."""
     return [f for f in findings if f.kind in FLAGGING_KINDS]
-
-
-def exit_code(findings: Iterable[Finding]) -> int:
-    """The CLI's exit code for a finished run with these findings (0 when nothing flags it)."""
-    return FLAGGED_EXIT_CODE if flagging(findings) else 0

@@ -10,6 +10,7 @@ from .datasets.base import Sequence
 from .errors import ConfigError, InputError
 from .geometry import is_rigid
 from .metrics import axis_aligned_extrinsic, perturb_extrinsic
+from .verdict import DEFAULT_START_UNCERTAINTY, StartUncertainty
 
 INIT_HELP = (
     "initial T_cam_lidar: 'auto' (the dataset's own initial guess, else axis-aligned), "
@@ -56,6 +57,40 @@ def read_transform_file(path: str | Path) -> np.ndarray:
     return T
 
 
+def start_uncertainty(init: str, stated: str | None = None) -> StartUncertainty:
+    """How far the start of ``--init`` may be from the truth: ``--init-uncertainty DEG,M`` when
+    given, else by the kind of start: ``perturb:DEG,M`` exactly DEG / M, ``gt`` 1 deg / 0.1 m, a
+    dataset's guess or a file 5 deg / 0.5 m, the axis-aligned guess
+    :data:`lsq_calib.verdict.DEFAULT_START_UNCERTAINTY`."""
+    if stated is not None:
+        deg, metres = _pair(stated, "--init-uncertainty", "DEG,M, e.g. 5,0.5")
+        return StartUncertainty(deg, metres)
+    spec = (init or "auto").strip()
+    if spec.startswith("perturb:"):
+        deg, metres = _pair(spec.split(":", 1)[1], f"--init '{spec}'", "perturb:DEG,M, e.g. perturb:2,0.2")
+        # a start of exactly 0 deg or 0 m is still allowed its own estimate's error
+        return StartUncertainty(max(deg, 0.1), max(metres, 0.01))
+    if spec == "gt":
+        return StartUncertainty(1.0, 0.1)
+    if spec in ("axis-aligned", "auto"):
+        return DEFAULT_START_UNCERTAINTY
+    return StartUncertainty(5.0, 0.5)
+
+
+def _pair(text: str, option: str, expected: str) -> tuple[float, float]:
+    """``"DEG,M"`` as two finite numbers, else a :class:`ConfigError` naming the option."""
+    import math
+
+    try:
+        deg_text, m_text = text.split(",")
+        deg, metres = float(deg_text), float(m_text)
+    except ValueError:
+        raise ConfigError(f"{option} must look like {expected}") from None
+    if not (math.isfinite(deg) and math.isfinite(metres) and deg >= 0 and metres >= 0):
+        raise ConfigError(f"{option} needs two finite numbers >= 0 ({expected}), got {text!r}")
+    return deg, metres
+
+
 def resolve_initial_extrinsic(spec: str, sequence: Sequence, seed: int) -> tuple[np.ndarray, str]:
     """The initial ``T_cam_lidar`` (4, 4) for ``--init`` and a description of where it came from."""
     spec = (spec or "auto").strip()
@@ -70,11 +105,8 @@ def resolve_initial_extrinsic(spec: str, sequence: Sequence, seed: int) -> tuple
             raise ConfigError(f"--init {spec} needs a ground-truth extrinsic, and {sequence.name} has none")
         if spec == "gt":
             return np.asarray(sequence.T_cam_lidar_gt, float), "ground truth"
-        try:
-            deg_text, m_text = spec.split(":", 1)[1].split(",")
-            deg, metres = float(deg_text), float(m_text)
-        except (IndexError, ValueError):
-            raise ConfigError(f"--init '{spec}' must look like perturb:DEG,M, e.g. perturb:2,0.2") from None
+        deg, metres = _pair(spec.split(":", 1)[1] if ":" in spec else "", f"--init '{spec}'",
+                            "perturb:DEG,M, e.g. perturb:2,0.2")
         T0 = perturb_extrinsic(sequence.T_cam_lidar_gt, deg, metres, np.random.default_rng(seed))
         return T0, f"ground truth perturbed by {deg:g} deg / {metres:g} m (seed {seed})"
     path = Path(spec)

@@ -27,10 +27,11 @@ from .datasets.synthetic import PRESETS, SyntheticConfig
 from .errors import LsqCalibError
 from .findings import Finding, flagging
 from .geometry import se3_inverse
-from .initial import resolve_initial_extrinsic
+from .initial import resolve_initial_extrinsic, start_uncertainty
 from .metrics import calibration_error
 from .odometry import OdometryConfig
 from .report import kitti_calib_line, result_dict, ros2_static_transform_command, rotation_to_rpy_deg
+from .verdict import StartUncertainty
 
 log = logging.getLogger(__name__)
 
@@ -70,6 +71,8 @@ class RunConfig:
     camera: str = "cam2"
     drive: str | int | None = None
     init: str = "auto"
+    init_uncertainty: str | None = None
+    starts: int = 1
     seed: int = 0
     out: Path | None = None
     force: bool = False
@@ -96,8 +99,8 @@ class RunSummary:
     edge_alignment_px : ``{"init": .., "final": ..}`` mean distance (px) of LiDAR depth edges to
         image edges over the overlay frames (NaN when no edges were found).
     files : names of the files written.
-    problems : the findings of the result that flag it (:func:`lsq_calib.findings.flagging`), in
-        order; the CLI ends with :func:`lsq_calib.findings.exit_code` after the files are written.
+    problems : the findings behind the result's verdict (failing or flagging ones), in order; the
+        CLI ends with the verdict's exit code after the files are written.
     """
 
     out_dir: Path
@@ -116,6 +119,8 @@ class RunSummary:
         r = self.result
         schedule = r.config.schedule
         rows: list[tuple[str, str]] = [
+            ("status", r.status + "".join(f"; {reason}" for reason in r.verdict.reasons[:1])
+             + (f" (+{len(r.verdict.reasons) - 1} more)" if len(r.verdict.reasons) > 1 else "")),
             ("dataset", f"{self.dataset} ({self.n_frames} frames)"),
             ("poses", self.pose_source),
             ("initial extrinsic", self.init_source),
@@ -311,6 +316,7 @@ def run(config: RunConfig, show_progress: bool = False) -> RunSummary:
         timings["odometry"] = time.perf_counter() - t
 
     T_init, init_source = resolve_initial_extrinsic(config.init, sequence, config.seed)
+    start = start_uncertainty(config.init, config.init_uncertainty)
     error_init = None
     if sequence.T_cam_lidar_gt is not None:
         error_init = calibration_error(T_init, sequence.T_cam_lidar_gt).as_dict()
@@ -326,12 +332,15 @@ def run(config: RunConfig, show_progress: bool = False) -> RunSummary:
         "odometry": odometry_diag,
         "T_cam_lidar_init": T_init,
         "init_source": init_source,
+        "start_uncertainty": {"rotation_deg": start.rotation_deg, "translation_m": start.translation_m},
+        "starts": config.starts,
         "T_cam_lidar_gt": sequence.T_cam_lidar_gt,
         "error_init": error_init,
     }
 
     t = time.perf_counter()
-    result = _calibrate(sequence, config.calibration, T_init, show_progress, out_dir, {**run_info, "timings_s": timings})
+    result = _calibrate(sequence, config.calibration, T_init, start, config.starts, show_progress, out_dir,
+                        {**run_info, "timings_s": timings})
     timings["calibration"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -351,7 +360,7 @@ def run(config: RunConfig, show_progress: bool = False) -> RunSummary:
         "coloured_cloud": cloud_stats,
         "pictures": pictures,
     })
-    problems = tuple(flagging(result.findings))
+    problems = tuple(f for f in result.findings if f.message in result.verdict.reasons)
     _write_results(out_dir, result, run_info, problems)
     return RunSummary(
         out_dir=out_dir,
@@ -383,15 +392,19 @@ def _odometry_poses(sequence: Sequence, out_dir: Path, config: RunConfig,
     }
 
 
-def _calibrate(sequence: Sequence, calibration: CalibrationConfig, T_init: np.ndarray, show_progress: bool,
-               out_dir: Path, run_info: dict[str, Any]) -> CalibrationResult:
-    """:func:`~lsq_calib.calibrate.calibrate` with a progress bar; an error is recorded in ``run.json``, then raised."""
+def _calibrate(sequence: Sequence, calibration: CalibrationConfig, T_init: np.ndarray, start: StartUncertainty,
+               starts: int, show_progress: bool, out_dir: Path, run_info: dict[str, Any]) -> CalibrationResult:
+    """:func:`~lsq_calib.calibrate.calibrate` (or :func:`~lsq_calib.multistart.calibrate_starts`
+    for several starts) with a progress bar; an error is recorded in ``run.json``, then raised."""
     from .calibrate import calibrate
+    from .multistart import calibrate_starts
     from .schedule import max_stage_count
 
-    say, close = _stage_progress(show_progress, max_stage_count(calibration), "calibration")
+    say, close = _stage_progress(show_progress, starts * max_stage_count(calibration), "calibration")
     try:
-        return calibrate(sequence, calibration, T_init, say)
+        if starts > 1:
+            return calibrate_starts(sequence, calibration, T_init, starts, start, say)[0]
+        return calibrate(sequence, calibration, T_init, say, start_uncertainty=start)
     except LsqCalibError as exc:
         write_json(out_dir / "run.json", {**run_info, "error": f"{exc.__class__.__name__}: {exc}"})
         raise
@@ -439,4 +452,6 @@ def _write_results(out_dir: Path, result: CalibrationResult, run_info: dict[str,
     write_json(out_dir / "run.json", {
         **run_info, "converged": result.converged, "warnings": list(result.warnings),
         "findings": [f.as_dict() for f in result.findings], "decisions": dict(result.decisions),
-        "poorly_constrained": problems[0].message if problems else None, "n_gaussians": result.n_gaussians})
+        "status": result.status, "verdict": result.verdict.as_dict(),
+        "poorly_constrained": next((f.message for f in flagging(result.findings)), None),
+        "n_gaussians": result.n_gaussians})

@@ -203,6 +203,8 @@ def result_dict(result: Any, run_info: dict[str, Any] | None = None) -> dict[str
             "final": None if result.error is None else result.error.as_dict(),
         }
     out = {
+        "status": result.status,
+        "verdict": result.verdict.as_dict(),
         "conventions": {
             "frames": FRAME_CONVENTION,
             "quaternion_xyzw": QUATERNION_CONVENTION,

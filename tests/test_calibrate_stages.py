@@ -48,9 +48,11 @@ def test_stage_rng_depends_only_on_the_place_in_the_schedule() -> None:
         assert not np.array_equal(a, other.uniform(size=4))
 
 
-def test_frame_selection_spreads_frames_evenly() -> None:
-    assert C.select_frames(20, 8).tolist() == [0, 3, 5, 8, 11, 14, 16, 19]
-    assert C.select_frames(3, 8).tolist() == [0, 1, 2]
+def test_even_index_fallback_spreads_frames_evenly() -> None:
+    from lsq_calib.keyframes import even_index_frames
+
+    assert list(even_index_frames(20, 8)) == [0, 3, 5, 8, 11, 14, 16, 19]
+    assert list(even_index_frames(3, 8)) == [0, 1, 2]
 
 
 def test_default_schedule_is_an_edges_only_level_then_two_full_levels() -> None:

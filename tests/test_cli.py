@@ -19,9 +19,10 @@ from lsq_calib.config import CalibrationConfig
 from lsq_calib.covariance import eigen_report
 from lsq_calib.datasets.io import read_image, read_key_value_file
 from lsq_calib.errors import DegenerateError, DivergedError
-from lsq_calib.findings import FLAGGED_EXIT_CODE, FLAGGING_KINDS, Finding, FindingKind
+from lsq_calib.findings import FLAGGING_KINDS, Finding, FindingKind
 from lsq_calib.geometry import se3_inverse
 from lsq_calib.report import quaternion_xyzw_to_rotation, rpy_deg_to_rotation
+from lsq_calib.verdict import FAILING_KINDS, judge
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 TINY = DATA / "tiny_synthetic.yaml"
@@ -188,7 +189,7 @@ class _Stop(Exception):
 def _stub_calibrate(monkeypatch: pytest.MonkeyPatch, exc: Exception) -> list:
     seen = []
 
-    def fake(sequence, config, T_init, progress=None):
+    def fake(sequence, config, T_init, progress=None, **kwargs):
         seen.append(config)
         raise exc
 
@@ -237,14 +238,14 @@ def test_diverged_exits_5(tmp_path: Path, monkeypatch, capsys) -> None:
 def test_poorly_constrained_direction_writes_files_then_exits_4(tmp_path: Path, monkeypatch, capsys) -> None:
     real = calibrate_module.calibrate
 
-    def flagged(sequence, config, T_init, progress=None):
-        result = real(sequence, config, T_init, progress)
+    def flagged(sequence, config, T_init, progress=None, **kwargs):
+        result = real(sequence, config, T_init, progress, **kwargs)
         cov = np.diag([1e-6, 1e-6, 0.04, 1e-8, 1e-8, 1e-8])  # rho_z: 20 cm
         report = eigen_report(cov)
         flagged = tuple(Finding(FindingKind.POORLY_CONSTRAINED, text, {"directions": list(report.poorly_constrained)})
                         for text in report.warnings)
         kept = tuple(f for f in result.findings if f.kind not in FLAGGING_KINDS)  # those of the replaced covariance go
-        return replace(result, covariance=cov, eigen=report, findings=kept + flagged,
+        return replace(result, covariance=cov, eigen=report, findings=kept + flagged, verdict=judge(kept + flagged, {}),
                        std_translation_m=report.std[:3], std_rotation_deg=report.std[3:])
 
     monkeypatch.setattr(calibrate_module, "calibrate", flagged)
@@ -279,13 +280,13 @@ def test_existing_result_folder_is_not_overwritten(tmp_path: Path, capsys) -> No
 def test_force_writes_into_an_existing_folder_and_a_clean_result_exits_0(tmp_path: Path, monkeypatch, capsys) -> None:
     real = calibrate_module.calibrate
 
-    def well_constrained(sequence, config, T_init, progress=None):
-        result = real(sequence, config, T_init, progress)
+    def well_constrained(sequence, config, T_init, progress=None, **kwargs):
+        result = real(sequence, config, T_init, progress, **kwargs)
         cov = np.diag([1e-6, 1e-6, 1e-6, 1e-8, 1e-8, 1e-8])  # 1 mm, 0.006 deg
         report = eigen_report(cov)
+        clean = tuple(f for f in result.findings if f.kind not in FLAGGING_KINDS | FAILING_KINDS)
         return replace(result, covariance=cov, eigen=report, std_translation_m=report.std[:3],
-                       std_rotation_deg=report.std[3:],
-                       findings=tuple(f for f in result.findings if f.kind not in FLAGGING_KINDS))
+                       std_rotation_deg=report.std[3:], findings=clean, verdict=judge(clean, {}))
 
     monkeypatch.setattr(calibrate_module, "calibrate", well_constrained)
     out = tmp_path / "run"
@@ -376,20 +377,26 @@ def test_config_file_sections_reach_the_calibration_config(tmp_path: Path) -> No
 _REAL_RESULT: dict = {}
 
 
-@pytest.mark.parametrize("kinds, code", [
-    ((), 0),
-    ((FindingKind.EDGE_TERM_OFF, FindingKind.NOT_CONVERGED, FindingKind.NO_COVARIANCE), 0),
-    ((FindingKind.NOT_CONVERGED, FindingKind.UNOBSERVED_DIRECTION), FLAGGED_EXIT_CODE),
-    ((FindingKind.POORLY_CONSTRAINED, FindingKind.UNOBSERVED_DIRECTION), FLAGGED_EXIT_CODE),
+@pytest.mark.parametrize("kinds, code, status", [
+    ((), 0, "calibrated"),
+    ((FindingKind.EDGE_TERM_OFF, FindingKind.NOT_CONVERGED, FindingKind.NO_COVARIANCE, FindingKind.STAGE_UNDONE), 0,
+     "calibrated"),
+    ((FindingKind.NOT_CONVERGED, FindingKind.UNOBSERVED_DIRECTION), 4, "poorly_constrained"),
+    ((FindingKind.POORLY_CONSTRAINED, FindingKind.UNOBSERVED_DIRECTION), 4, "poorly_constrained"),
+    ((FindingKind.UNOBSERVED_DIRECTION, FindingKind.WALKED_OFF), 6, "failed"),
+    ((FindingKind.EDGES_WORSE,), 6, "failed"),
+    ((FindingKind.STARTS_DISAGREE, FindingKind.EDGES_WORSE), 6, "failed"),
 ])
-def test_findings_map_to_the_exit_code(kinds, code, tmp_path: Path, monkeypatch, capsys) -> None:
+def test_verdict_maps_to_the_exit_code(kinds, code, status, tmp_path: Path, monkeypatch, capsys) -> None:
+    """Exit 0 for calibrated, 4 for poorly_constrained, 6 for failed, after the files are written;
+    the first reason on stderr, the status first in result.json and in the summary."""
     real = calibrate_module.calibrate
 
-    def with_findings(sequence, config, T_init, progress=None):
+    def with_findings(sequence, config, T_init, progress=None, **kwargs):
         if "result" not in _REAL_RESULT:  # one real run on the tiny scene serves every case
-            _REAL_RESULT["result"] = real(sequence, config, T_init, progress)
+            _REAL_RESULT["result"] = real(sequence, config, T_init, progress, **kwargs)
         findings = tuple(Finding(k, f"finding {i}: {k.value}", {"i": i}) for i, k in enumerate(kinds))
-        return replace(_REAL_RESULT["result"], findings=findings)
+        return replace(_REAL_RESULT["result"], findings=findings, verdict=judge(findings, {}))
 
     monkeypatch.setattr(calibrate_module, "calibrate", with_findings)
     out = tmp_path / "o"
@@ -398,15 +405,20 @@ def test_findings_map_to_the_exit_code(kinds, code, tmp_path: Path, monkeypatch,
     assert FILES <= {p.name for p in out.iterdir()}  # written whatever the findings
     errors = [line for line in captured.err.splitlines() if line.startswith("lsq-calib: error")]
     flagging = [f"finding {i}: {k.value}" for i, k in enumerate(kinds) if k in FLAGGING_KINDS]
+    failing = [f"finding {i}: {k.value}" for i, k in enumerate(kinds) if k in FAILING_KINDS]
+    reasons = failing or flagging
     if code:
-        assert len(errors) == 1 and errors[0].startswith(f"lsq-calib: error: {flagging[0]} (results written to {out}")
-        assert ("1 more in result.json" in errors[0]) == (len(flagging) == 2)
+        assert len(errors) == 1 and errors[0].startswith(f"lsq-calib: error: {reasons[0]} (results written to {out}")
+        assert ("1 more in result.json" in errors[0]) == (len(reasons) == 2)
     else:
         assert not errors
+    assert captured.out.splitlines()[0].split()[:2] == ["status", status + (";" if reasons else "")]
     for i, k in enumerate(kinds):  # every finding is in the summary's warnings
         assert f"finding {i}: {k.value}" in captured.out
     run = json.loads((out / "run.json").read_text())
     assert [f["kind"] for f in run["findings"]] == [k.value for k in kinds]
     assert run["poorly_constrained"] == (flagging[0] if flagging else None)
     result = json.loads((out / "result.json").read_text())
+    assert next(iter(result)) == "status" and result["status"] == status == run["status"]
+    assert result["verdict"]["reasons"] == reasons
     assert result["findings"] == run["findings"] and result["warnings"] == [f["message"] for f in run["findings"]]

@@ -27,6 +27,7 @@ from lsq_calib.report import (
     rpy_deg_to_rotation,
     to_jsonable,
 )
+from lsq_calib.verdict import judge
 
 
 def _random_rotations(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -127,6 +128,7 @@ def _fake_result(covariance: np.ndarray, with_gt: bool) -> CalibrationResult:
         error_init=calibration_error(T_init, T_gt) if with_gt else None,
         findings=() if finite else (Finding(FindingKind.NO_COVARIANCE, "no covariance: undetermined",
                                             {"reason": "undetermined", "sizes": np.array([2, 3])}),),
+        verdict=judge((), {"edge_init_px": 4.0, "edge_final_px": 3.0}),
         decisions={"contour_window_px": 3, "edge_term": True, "pyramid_scales": [0.25, 0.5, 1.0]},
         timings_s={"optimisation": 1.5},
         n_gaussians=1234, config=CalibrationConfig(), proxy=None,  # type: ignore[arg-type]
@@ -147,6 +149,8 @@ def test_result_dict_is_valid_json_with_both_directions() -> None:
     np.testing.assert_allclose(np.asarray(data["T_cam_lidar"]["matrix"]) @ np.asarray(data["T_lidar_cam"]["matrix"]),
                                np.eye(4), atol=1e-12)
     assert data["covariance"]["order"] == COVARIANCE_ORDER and "camera frame" in COVARIANCE_ORDER
+    assert list(data)[:2] == ["status", "verdict"] and data["status"] == "calibrated"  # the status first
+    assert data["verdict"]["checks"]["edge_final_px"] == 3.0 and data["verdict"]["reasons"] == []
     np.testing.assert_allclose(data["covariance"]["matrix"], cov)
     assert data["covariance"]["std_translation_m"]["z"] == pytest.approx(0.03)
     assert data["covariance"]["std_rotation_deg"]["x"] == pytest.approx(np.degrees(1e-3))

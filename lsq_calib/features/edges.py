@@ -240,3 +240,30 @@ def edge_support(camera: Camera, T_cam_lidar: np.ndarray, T_world_lidar: np.ndar
     if len(p_world) == 0:
         return 0, 0
     return len(p_world), int(world_cell_groups(p_world, cell_m).max()) + 1
+
+
+def edge_distance_px(camera: Camera, T_cam_lidar: np.ndarray, edges: dict[int, tuple[np.ndarray, np.ndarray]],
+                     clip_px: float = 20.0) -> float:
+    """Mean distance (px) from the LiDAR depth-edge points in view to the nearest image edge.
+
+    ``edges``: frame -> (edge points (P, 3+) in that frame's LiDAR frame, (H, W) bool image edges
+    of ``camera``'s resolution). Each point's distance is clipped at ``clip_px`` so that points
+    with no image edge near them (sky, texture-less walls) weigh no more than a clear miss.
+    NaN when no point is in view.
+    """
+    from ..sampling import sample_image
+
+    total, count = 0.0, 0
+    for points, image_edges in edges.values():
+        p_cam = transform_points(np.asarray(T_cam_lidar, dtype=float), points_in_view(camera, T_cam_lidar, points,
+                                                                                      margin=0.0)[:, :3])
+        if len(p_cam) == 0:
+            continue
+        uv, _ = camera.project(p_cam)
+        inside = camera.in_image(uv, margin=0.0)
+        if not np.any(inside):
+            continue
+        dist = sample_image(distance_field(image_edges, clip_px, smooth_sigma=0.0), uv[inside]).reshape(-1)
+        total += float(dist.sum())
+        count += int(dist.size)
+    return total / count if count else float("nan")

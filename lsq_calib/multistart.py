@@ -1,0 +1,104 @@
+"""Several starts, one answer: run :func:`~lsq_calib.calibrate.calibrate` from perturbed starts,
+measure their spread and take the consensus.
+
+The starts are the given one and ``n - 1`` draws at half the start's stated uncertainty around
+it (a start that is itself that far off stays within the stated bound). The consensus is the
+medoid: the result whose summed distance to the others is least. Runs that end farther apart
+than :data:`lsq_calib.verdict.AGREE_DEG` / ``AGREE_M`` disagree, and the consensus is then
+``failed``: the data do not single out one extrinsic from where the user said the start lies.
+"""
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from .calibrate import CalibrationResult, calibrate
+from .config import CalibrationConfig
+from .datasets.base import Sequence
+from .errors import ConfigError
+from .findings import Finding, FindingKind
+from .metrics import calibration_error, perturb_extrinsic
+from .verdict import AGREE_DEG, AGREE_M, DEFAULT_START_UNCERTAINTY, StartUncertainty, judge
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Spread:
+    """How far apart the runs ended.
+
+    Attributes
+    ----------
+    rotation_deg, translation_m : (n, n) pairwise distances of the results, deg and m.
+    consensus : index of the consensus (medoid) run.
+    """
+
+    rotation_deg: np.ndarray
+    translation_m: np.ndarray
+    consensus: int
+
+    @property
+    def max_rotation_deg(self) -> float:
+        return float(self.rotation_deg.max())
+
+    @property
+    def max_translation_m(self) -> float:
+        return float(self.translation_m.max())
+
+    @property
+    def agree(self) -> bool:
+        return self.max_rotation_deg <= AGREE_DEG and self.max_translation_m <= AGREE_M
+
+
+def start_extrinsics(T_init: np.ndarray, n: int, start: StartUncertainty, seed: int) -> list[np.ndarray]:
+    """The given start and ``n - 1`` seeded draws at half its stated uncertainty around it, (4, 4) each."""
+    rng = np.random.default_rng([seed, 0x5A5A])
+    return [np.asarray(T_init, float)] + [
+        perturb_extrinsic(T_init, 0.5 * start.rotation_deg, 0.5 * start.translation_m, rng) for _ in range(n - 1)]
+
+
+def spread(results: list[CalibrationResult]) -> Spread:
+    """Pairwise distances of the results' extrinsics and the medoid."""
+    n = len(results)
+    rot, trans = np.zeros((n, n)), np.zeros((n, n))
+    for i in range(n):
+        for j in range(i + 1, n):
+            d = calibration_error(results[i].T_cam_lidar, results[j].T_cam_lidar)
+            rot[i, j] = rot[j, i] = d.rotation_deg
+            trans[i, j] = trans[j, i] = d.translation_m
+    # medoid in units of the agreement thresholds, so that degrees and metres weigh alike
+    consensus = int(np.argmin((rot / AGREE_DEG + trans / AGREE_M).sum(axis=1)))
+    return Spread(rot, trans, consensus)
+
+
+def calibrate_starts(sequence: Sequence, config: CalibrationConfig, T_cam_lidar_init: np.ndarray, n_starts: int,
+                     start_uncertainty: StartUncertainty | None = None,
+                     progress: Callable[[str], None] | None = None) -> tuple[CalibrationResult, list[CalibrationResult]]:
+    """(consensus result, every run) of ``n_starts`` calibrations; the consensus carries the
+    spread in its verdict's checks and is ``failed`` when the runs disagree."""
+    if not (isinstance(n_starts, int) and n_starts >= 1):
+        raise ConfigError(f"--starts must be an integer >= 1, got {n_starts!r}")
+    start = start_uncertainty or DEFAULT_START_UNCERTAINTY
+    runs = []
+    for k, T0 in enumerate(start_extrinsics(T_cam_lidar_init, n_starts, start, config.seed)):
+        log.info("start %d of %d", k + 1, n_starts)
+        say = None if progress is None else (lambda text, k=k: progress(f"start {k + 1}/{n_starts}: {text}"))
+        runs.append(calibrate(sequence, replace(config, seed=config.seed + k), T0, say, start_uncertainty=start))
+    if n_starts == 1:
+        return runs[0], runs
+    s = spread(runs)
+    best = runs[s.consensus]
+    figures = {"starts": n_starts, "spread_deg": s.max_rotation_deg, "spread_m": s.max_translation_m,
+               "consensus": s.consensus, "statuses": [r.verdict.status.value for r in runs]}
+    findings = list(best.findings)
+    if not s.agree:
+        findings.append(Finding(
+            FindingKind.STARTS_DISAGREE,
+            f"the {n_starts} starts ended up to {s.max_rotation_deg:.2f} deg / {s.max_translation_m:.3f} m apart "
+            f"(agreement needs {AGREE_DEG:g} deg / {AGREE_M:g} m): the data do not single out one extrinsic",
+            figures))
+    verdict = judge(findings, {**best.verdict.checks, "multistart": figures})
+    return replace(best, findings=tuple(findings), verdict=verdict), runs

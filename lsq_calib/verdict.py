@@ -1,0 +1,126 @@
+"""The verdict on a calibration: ``calibrated``, ``poorly_constrained`` or ``failed``, with reasons.
+
+A result is ``failed`` when the data show it is not to be trusted:
+
+* **walked off**: a stage took the extrinsic farther from the start than the start's stated
+  uncertainty allows (the stage is undone, :func:`beyond_start`); a correct answer lies within
+  that distance of the start, up to its own error (:data:`ESTIMATE_SLACK_DEG`, ``_M``);
+* **edges worse**: the LiDAR depth edges lie farther from the image edges at the end than at the
+  start (:func:`lsq_calib.features.edge_distance_px`; measured on the KITTI sample: 6.2-7.9 px at
+  2 deg / 0.2 m starts, 5.4 px at the truth, 5.2 px at every converged result; a 0.1 deg move
+  changes it by up to 0.3 px, so :data:`EDGE_WORSE_SLACK_PX` is below any meaningful move);
+* **starts disagree**: runs from several starts ended farther apart than :data:`AGREE_DEG` /
+  :data:`AGREE_M` (:mod:`lsq_calib.multistart`).
+
+Otherwise it is ``poorly_constrained`` when a finding flags a direction
+(:data:`lsq_calib.findings.FLAGGING_KINDS`), else ``calibrated``.
+"""
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Any
+
+from .errors import ConfigError
+from .findings import Finding, FindingKind, flagging
+
+#: a correct answer's own error (deg, m) on top of the start's stated uncertainty
+ESTIMATE_SLACK_DEG, ESTIMATE_SLACK_M = 0.5, 0.05
+#: the end's edge distance may exceed the start's by this much before the run counts as worse, px
+EDGE_WORSE_SLACK_PX = 0.05
+#: runs from different starts agree when every pair is within these, deg and m
+AGREE_DEG, AGREE_M = 0.5, 0.1
+
+#: exit codes of the CLI per status (failed results still write their files first)
+EXIT_CODES = {"calibrated": 0, "poorly_constrained": 4, "failed": 6}
+
+
+class Status(str, Enum):
+    """The verdict on a result."""
+
+    CALIBRATED = "calibrated"
+    POORLY_CONSTRAINED = "poorly_constrained"
+    FAILED = "failed"
+
+
+@dataclass(frozen=True)
+class StartUncertainty:
+    """How far the start may be from the truth: the user's statement about the initial extrinsic.
+
+    Attributes
+    ----------
+    rotation_deg : largest rotation error of the start, deg.
+    translation_m : largest translation error of the start, m.
+    """
+
+    rotation_deg: float
+    translation_m: float
+
+    def __post_init__(self) -> None:
+        import math
+
+        for name in ("rotation_deg", "translation_m"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ConfigError(f"start uncertainty {name} must be a number > 0, got {value!r}")
+
+
+#: the start's uncertainty when nobody states it: a camera within 10 deg and 1.5 m of an
+#: axis-aligned guess at the LiDAR origin covers the rigs we know (KITTI 0.3 m, KITTI-360 0.9 m)
+DEFAULT_START_UNCERTAINTY = StartUncertainty(10.0, 1.5)
+
+
+def beyond_start(moved_deg: float, moved_m: float, start: StartUncertainty) -> bool:
+    """Whether an extrinsic ``moved_deg`` / ``moved_m`` from the start lies beyond what the start allows."""
+    return moved_deg > start.rotation_deg + ESTIMATE_SLACK_DEG or moved_m > start.translation_m + ESTIMATE_SLACK_M
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """The status of a result and why.
+
+    Attributes
+    ----------
+    status : :class:`Status`.
+    reasons : one line per reason (empty when calibrated).
+    checks : the figures behind the verdict (edge distances px, move from the start deg / m,
+        the start's uncertainty, undone stages, spread of the starts).
+    """
+
+    status: Status
+    reasons: tuple[str, ...] = ()
+    checks: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def exit_code(self) -> int:
+        return EXIT_CODES[self.status.value]
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"status": self.status.value, "reasons": list(self.reasons), "checks": self.checks}
+
+
+#: finding kinds that make a result failed
+FAILING_KINDS = frozenset({FindingKind.WALKED_OFF, FindingKind.EDGES_WORSE, FindingKind.STARTS_DISAGREE})
+
+
+def judge(findings: Iterable[Finding], checks: dict[str, Any]) -> Verdict:
+    """The verdict of a result from its findings (failing kinds first, then flagging ones)."""
+    findings = list(findings)
+    failing = [f.message for f in findings if f.kind in FAILING_KINDS]
+    if failing:
+        return Verdict(Status.FAILED, tuple(failing), checks)
+    flagged = [f.message for f in flagging(findings)]
+    if flagged:
+        return Verdict(Status.POORLY_CONSTRAINED, tuple(flagged), checks)
+    return Verdict(Status.CALIBRATED, (), checks)
+
+
+def edges_worse(edge_init_px: float, edge_final_px: float) -> Finding | None:
+    """The EDGES_WORSE finding when the edge distance ended worse than it started, else ``None``."""
+    if not (edge_final_px > edge_init_px + EDGE_WORSE_SLACK_PX):  # NaN (no edges in view) never fails
+        return None
+    return Finding(FindingKind.EDGES_WORSE,
+                   f"the LiDAR depth edges lie farther from the image edges at the end than at the start "
+                   f"({edge_init_px:.2f} -> {edge_final_px:.2f} px): the image terms pulled the extrinsic away",
+                   {"edge_init_px": edge_init_px, "edge_final_px": edge_final_px})
