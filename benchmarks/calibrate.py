@@ -46,7 +46,7 @@ def verdict(ok: bool) -> str:
 def print_runs(records: list[RunRecord]) -> None:
     """One line per run: errors, sigmas, time, memory."""
     print(f"{'dataset':<22} {'start':<20} {'E_r deg':>8} {'E_t m':>7} {'sigma t (x,y,z) mm':>20} "
-          f"{'sigma r (x,y,z) deg':>21} {'time s':>7} {'RSS GiB':>7}  converged")
+          f"{'sigma r (x,y,z) deg':>21} {'time s':>7} {'RSS GiB':>7}  converged  status")
     for r in records:
         if not r.ok:
             print(f"{r.dataset:<22} {r.start:<20} FAILED after {r.wall_time_s:.1f} s: {r.error}")
@@ -54,7 +54,8 @@ def print_runs(records: list[RunRecord]) -> None:
         sig_t = ",".join(fmt(1e3 * s, 1) for s in r.std_translation_m)
         sig_r = ",".join(fmt(s, 3) for s in r.std_rotation_deg)
         print(f"{r.dataset:<22} {r.start:<20} {r.E_r_deg:8.3f} {r.E_t_m:7.3f} {sig_t:>20} {sig_r:>21} "
-              f"{r.wall_time_s:7.1f} {r.peak_rss_mib / 1024:7.2f}  {'yes' if r.converged else 'no'}")
+              f"{r.wall_time_s:7.1f} {r.peak_rss_mib / 1024:7.2f}  {'yes' if r.converged else 'no':<9}  {r.verdict}"
+              + (f" ({r.verdict_reasons[0][:90]})" if r.verdict_reasons and r.verdict != "calibrated" else ""))
     print("(RSS: peak resident memory of the whole process so far, getrusage)")
 
 

@@ -43,6 +43,8 @@ class RunRecord:
         decreases, so it bounds this run's peak from above), MiB.
     n_gaussians : proxy size.
     warnings : the result's warnings.
+    verdict, verdict_reasons : the result's status (``calibrated``, ``poorly_constrained``,
+        ``failed``; empty when the run raised) and its reasons.
     T_cam_lidar : (16,) the estimate, row-major (NaN for a failed run).
     T_cam_lidar_init : (16,) the start, row-major.
     """
@@ -78,6 +80,8 @@ class RunRecord:
     warnings: tuple[str, ...]
     T_cam_lidar: tuple[float, ...]
     T_cam_lidar_init: tuple[float, ...]
+    verdict: str = ""
+    verdict_reasons: tuple[str, ...] = ()
 
     @property
     def ok(self) -> bool:
@@ -101,7 +105,8 @@ class RunRecord:
             "pose_source": self.pose_source, "ablation": self.ablation, "start": self.start,
             "start_group": self.start_group, "start_index": self.start_index,
             "perturbation_deg": self.perturbation_deg, "perturbation_m": self.perturbation_m,
-            "calibration_seed": self.calibration_seed, "status": self.status, "error": self.error,
+            "calibration_seed": self.calibration_seed, "status": self.status, "verdict": self.verdict,
+            "verdict_reasons": " | ".join(self.verdict_reasons), "error": self.error,
             "E_r_deg": self.E_r_deg, "E_t_m": self.E_t_m,
             "E_r_init_deg": self.E_r_init_deg, "E_t_init_m": self.E_t_init_m,
         }

@@ -18,6 +18,7 @@ from ..config_file import apply_overrides
 from ..datasets.base import Sequence
 from ..errors import LsqCalibError
 from ..metrics import calibration_error
+from ..verdict import StartUncertainty
 from .records import RunRecord, peak_rss_mib, within_two_sigma
 from .specs import DatasetSpec, EvalConfig, Start, initial_extrinsics, parse_dataset_spec
 from .tables import write_results_csv, write_tables
@@ -56,7 +57,10 @@ def run_once(sequence: Sequence, spec: DatasetSpec, ablation: str, start: Start,
         return failed(pose_error, 0.0)
     t0 = time.perf_counter()
     try:
-        result: CalibrationResult = calibrate(sequence, calibration, T_cam_lidar_init=start.T_cam_lidar)
+        stated = (StartUncertainty(start.perturbation_deg, start.perturbation_m)
+                  if start.perturbation_deg > 0 and start.perturbation_m > 0 else None)  # NaN: axis-aligned
+        result: CalibrationResult = calibrate(sequence, calibration, T_cam_lidar_init=start.T_cam_lidar,
+                                              start_uncertainty=stated)
     except LsqCalibError as exc:
         log.info("%s / %s / %s failed: %s: %s", dataset, ablation, start.label, type(exc).__name__, exc)
         return failed(f"{type(exc).__name__}: {exc}", time.perf_counter() - t0)
@@ -74,6 +78,7 @@ def run_once(sequence: Sequence, spec: DatasetSpec, ablation: str, start: Start,
                      and err.translation_m <= config.success_translation_m),
         wall_time_s=wall, peak_rss_mib=peak_rss_mib(), n_gaussians=int(result.n_gaussians),
         warnings=tuple(result.warnings), T_cam_lidar=tuple(float(v) for v in np.ravel(result.T_cam_lidar)),
+        verdict=result.status, verdict_reasons=tuple(result.verdict.reasons),
     )
 
 
