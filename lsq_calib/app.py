@@ -33,6 +33,11 @@ LOG_FORMAT = "%(levelname)s %(name)s: %(message)s"
 #: dataset kinds the command lines accept
 DATASET_KINDS = ("synthetic", "kitti", "kitti-raw", "kitti360", "folder")
 
+
+def default_camera(kind: str) -> str:
+    """The camera a dataset kind calibrates when none is named: KITTI's cam2, KITTI-360's cam0."""
+    return "cam0" if kind == "kitti360" else "cam2"
+
 #: ``pose_source`` of a sequence whose LiDAR poses come from :mod:`lsq_calib.odometry`
 ODOMETRY_POSE_SOURCE = "lidar odometry (scan-to-map point-to-plane ICP)"
 

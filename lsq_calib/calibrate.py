@@ -36,7 +36,7 @@ from .features import (
     select_observations,
 )
 from .findings import Finding, FindingKind
-from .geometry import rotation_angle_deg, se3_inverse
+from .geometry import rotation_angle_deg, se3_inverse, se3_log
 from .keyframes import Excitation, select_keyframes
 from .metrics import CalibrationError, calibration_error
 from .observability import GeometricSupport, extrinsic_information, geometric_support
@@ -63,6 +63,7 @@ from .sampling import dense_inverse_depth_image, gradient_pixel_samples, lidar_i
 from .schedule import (
     DENSE_DEPTH,
     EDGE_ALIGNMENT,
+    MIN_DIAGONAL,
     PHOTOMETRIC,
     SPARSE_DEPTH,
     Level,
@@ -70,7 +71,15 @@ from .schedule import (
     build_schedule,
 )
 from .solver import ParameterBlock, SolveResult, SolverOptions, Term, solve
-from .verdict import DEFAULT_START_UNCERTAINTY, StartUncertainty, Verdict, beyond_start, edges_worse, judge
+from .verdict import (
+    DEFAULT_START_UNCERTAINTY,
+    StartUncertainty,
+    Verdict,
+    beyond_start,
+    edges_worse,
+    judge,
+    terms_disagree,
+)
 
 __all__ = ["CalibrationConfig", "CalibrationResult", "StageRecord", "calibrate"]
 
@@ -608,16 +617,50 @@ def calibrate(
     findings = ([edge_finding] if edge_finding else []) + state.undone + uncertainty.findings
     if not state.converged and state.records:
         findings.append(_not_converged(state.records[-1], config))
-    verdict = _verdict(data, T_init, state.T_cam_lidar, start, findings)
+    verdict = _verdict(data, T_init, state.T_cam_lidar, start, findings, schedule, config, uncertainty.covariance)
     timings["total"] = time.perf_counter() - t_start
     log.info("verdict: %s%s", verdict.status.value, "".join(f"; {r}" for r in verdict.reasons))
     return _result(sequence, config, state, proxy, uncertainty, T_init, tuple(findings), verdict, decisions, timings)
 
 
+def edge_cross_check(data: FrameData, level: Level, T_cam_lidar: np.ndarray, config: CalibrationConfig
+                     ) -> tuple[float, float, np.ndarray, str] | None:
+    """(deg, m, xi (6,), solver message) that the edge term alone, all six degrees of freedom
+    free, moves ``T_cam_lidar`` at ``level`` (``xi``: the move as a left perturbation, [rho (m),
+    phi (rad)]); ``None`` without the edge term.
+
+    Edge alignment and photo-consistency observe the extrinsic through different physics (one
+    frame's depth edges against its image edges; the texture's agreement across views); at a
+    right answer the edge term's own minimum lies within the answer's error (on the KITTI
+    sample 0.07-0.12 deg / 0.7-1.2 cm from every converged start, all at one point).
+    """
+    if not data.edge_term:
+        return None
+    terms = level_terms(LevelData(data, level), None, replace(config, experimental=replace(  # type: ignore[arg-type]
+        config.experimental, rendered_photometric=False)), T_cam_lidar, np.random.default_rng(0))
+    if EDGE_ALIGNMENT not in terms:
+        return None
+    res = solve([terms[EDGE_ALIGNMENT]], {EXTRINSIC: ParameterBlock.se3(EXTRINSIC, T_cam_lidar)}, [EXTRINSIC],
+                SolverOptions(max_iterations=config.schedule.image_iterations, min_diagonal=MIN_DIAGONAL))
+    T_edge = res.values[EXTRINSIC]
+    moved_deg, moved_m = _extrinsic_delta(T_cam_lidar, T_edge)
+    return moved_deg, moved_m, se3_log(T_edge @ se3_inverse(T_cam_lidar)), res.message
+
+
 def _verdict(data: FrameData, T_init: np.ndarray, T_final: np.ndarray, start: StartUncertainty,
-             findings: list[Finding]) -> Verdict:
-    """The verdict from the findings and the edge distance at the start and the end (appends
-    its own findings to ``findings``)."""
+             findings: list[Finding], schedule: tuple[Level, ...], config: CalibrationConfig,
+             covariance: np.ndarray) -> Verdict:
+    """The verdict from the findings, the edge distance at the start and the end, and the edge
+    term's own minimum near the answer (appends its own findings to ``findings``)."""
+    cross = edge_cross_check(data, schedule[-1], T_final, config) if schedule else None
+    if cross is not None:
+        moved_deg, moved_m, xi, message = cross
+        sigmas = _mahalanobis(xi, covariance)
+        log.info("edge term alone moves the answer %.3f deg / %.3f m, %.1f sigma (%s)", moved_deg, moved_m, sigmas,
+                 message)
+        disagree = terms_disagree(moved_deg, moved_m, sigmas, message)
+        if disagree is not None:
+            findings.append(disagree)
     edge_init = edge_distance_px(data.camera, T_init, data.edges)
     edge_final = edge_distance_px(data.camera, T_final, data.edges)
     worse = edges_worse(edge_init, edge_final)
@@ -627,7 +670,17 @@ def _verdict(data: FrameData, T_init: np.ndarray, T_final: np.ndarray, start: St
     checks = {"edge_init_px": edge_init, "edge_final_px": edge_final, "moved_deg": moved_deg, "moved_m": moved_m,
               "start_rotation_deg": start.rotation_deg, "start_translation_m": start.translation_m,
               "path_length_m": data.excitation.path_length_m, "rotation_range_deg": data.excitation.rotation_range_deg}
+    if cross is not None:
+        checks.update(edge_alone_moved_deg=cross[0], edge_alone_moved_m=cross[1],
+                      edge_alone_moved_sigmas=_mahalanobis(cross[2], covariance))
     return judge(findings, checks)
+
+
+def _mahalanobis(xi: np.ndarray, covariance: np.ndarray) -> float:
+    """``sqrt(xi^T C^-1 xi)`` (inf when the covariance is undetermined)."""
+    if not np.all(np.isfinite(covariance)):
+        return float("inf")
+    return float(np.sqrt(max(float(xi @ np.linalg.solve(covariance, xi)), 0.0)))
 
 
 # ------------------------------------------------------------------------------ uncertainty

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from . import __version__
-from .app import DATASET_KINDS, ArgumentParser, command_logging
+from .app import DATASET_KINDS, ArgumentParser, command_logging, default_camera
 from .errors import LsqCalibError
 from .initial import INIT_HELP
 
@@ -156,7 +156,7 @@ def run_config_from_args(args: argparse.Namespace) -> RunConfig:
         root=args.root,
         path=args.path,
         frames=args.frames,
-        camera=args.camera or ("cam0" if args.dataset == "kitti360" else "cam2"),
+        camera=args.camera or default_camera(args.dataset or "synthetic"),
         drive=args.drive,
         init=args.init,
         init_uncertainty=args.init_uncertainty,

@@ -32,6 +32,8 @@ class FindingKind(str, Enum):
     WALKED_OFF = "walked_off"
     #: the LiDAR-to-image edge distance ended worse than it started; data: both distances, px
     EDGES_WORSE = "edges_worse"
+    #: the edge term alone moves the answer beyond the agreement thresholds; data: the move
+    TERMS_DISAGREE = "terms_disagree"
     #: runs from several starts ended apart; data: spread (deg, m), the agreement thresholds
     STARTS_DISAGREE = "starts_disagree"
 

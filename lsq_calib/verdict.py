@@ -9,6 +9,12 @@ A result is ``failed`` when the data show it is not to be trusted:
   start (:func:`lsq_calib.features.edge_distance_px`; measured on the KITTI sample: 6.2-7.9 px at
   2 deg / 0.2 m starts, 5.4 px at the truth, 5.2 px at every converged result; a 0.1 deg move
   changes it by up to 0.3 px, so :data:`EDGE_WORSE_SLACK_PX` is below any meaningful move);
+* **terms disagree**: the edge term alone moves the answer farther than :data:`AGREE_DEG` /
+  :data:`AGREE_M` (:func:`lsq_calib.calibrate.edge_cross_check`: on the KITTI sample it moves
+  converged answers 0.07-0.12 deg / 0.7-1.2 cm; on the KITTI-360 excerpt, whose hedge gives
+  image edges everywhere, 0.29 deg / 0.20 m from an answer 0.33 deg / 0.12 m off, and 0.50 deg /
+  0.19 m from the truth: one of the two terms is biased there and the joint answer is not to be
+  trusted);
 * **starts disagree**: runs from several starts ended farther apart than :data:`AGREE_DEG` /
   :data:`AGREE_M` (:mod:`lsq_calib.multistart`).
 
@@ -31,6 +37,9 @@ ESTIMATE_SLACK_DEG, ESTIMATE_SLACK_M = 0.5, 0.05
 EDGE_WORSE_SLACK_PX = 0.05
 #: runs from different starts agree when every pair is within these, deg and m
 AGREE_DEG, AGREE_M = 0.5, 0.1
+#: the edge term alone may move the answer this many of its own sigmas (Mahalanobis) before the
+#: two image terms count as disagreeing
+DISAGREE_SIGMAS = 3.0
 
 #: exit codes of the CLI per status (failed results still write their files first)
 EXIT_CODES = {"calibrated": 0, "poorly_constrained": 4, "failed": 6}
@@ -101,7 +110,8 @@ class Verdict:
 
 
 #: finding kinds that make a result failed
-FAILING_KINDS = frozenset({FindingKind.WALKED_OFF, FindingKind.EDGES_WORSE, FindingKind.STARTS_DISAGREE})
+FAILING_KINDS = frozenset({FindingKind.WALKED_OFF, FindingKind.EDGES_WORSE, FindingKind.TERMS_DISAGREE,
+                           FindingKind.STARTS_DISAGREE})
 
 
 def judge(findings: Iterable[Finding], checks: dict[str, Any]) -> Verdict:
@@ -124,3 +134,19 @@ def edges_worse(edge_init_px: float, edge_final_px: float) -> Finding | None:
                    f"the LiDAR depth edges lie farther from the image edges at the end than at the start "
                    f"({edge_init_px:.2f} -> {edge_final_px:.2f} px): the image terms pulled the extrinsic away",
                    {"edge_init_px": edge_init_px, "edge_final_px": edge_final_px})
+
+
+def terms_disagree(moved_deg: float, moved_m: float, sigmas: float = float("inf"), message: str = ""
+                   ) -> Finding | None:
+    """The TERMS_DISAGREE finding when the edge term alone moves the answer beyond the agreement
+    thresholds and by more than :data:`DISAGREE_SIGMAS` of the answer's own covariance
+    (``sigmas``, the Mahalanobis length of the move; a move along a direction the covariance
+    already calls unconstrained is that, not a disagreement), else ``None``."""
+    if (moved_deg <= AGREE_DEG and moved_m <= AGREE_M) or sigmas <= DISAGREE_SIGMAS:
+        return None
+    return Finding(FindingKind.TERMS_DISAGREE,
+                   f"the edge term alone moves the answer {moved_deg:.2f} deg / {moved_m:.3f} m (agreement needs "
+                   f"{AGREE_DEG:g} deg / {AGREE_M:g} m): edge alignment and photo-consistency disagree here, so one of "
+                   "them is biased (dense texture, moving objects) and the answer is not to be trusted",
+                   {"moved_deg": moved_deg, "moved_m": moved_m, "sigmas": sigmas, "solver": message,
+                    "agree_deg": AGREE_DEG, "agree_m": AGREE_M})

@@ -137,3 +137,14 @@ def test_calibrate_starts_reports_the_spread_and_fails_when_starts_disagree(tiny
     assert best.status == "failed" or not disagree
     with pytest.raises(ConfigError):
         M.calibrate_starts(seq, tiny_calibration_config(), T_init, 0)
+
+
+def test_terms_disagree_beyond_the_agreement_thresholds() -> None:
+    from lsq_calib.verdict import AGREE_DEG, AGREE_M, terms_disagree
+
+    assert terms_disagree(0.12, 0.012) is None  # the KITTI sample's converged answers
+    worse = terms_disagree(0.29, 0.20, 100.0, "max iterations")  # the KITTI-360 excerpt (sigmas of mm)
+    assert terms_disagree(0.29, 0.20, 0.2) is None  # along a direction the covariance leaves open
+    assert worse is not None and worse.kind == FindingKind.TERMS_DISAGREE and worse.data["moved_m"] == 0.20
+    assert terms_disagree(AGREE_DEG + 0.01, 0.0) is not None and terms_disagree(0.0, AGREE_M + 0.01) is not None
+    assert judge([worse], {}).status == Status.FAILED

@@ -21,9 +21,10 @@ EXIT_CODES_HELP = (
 
 DATASET_HELP = (
     "dataset to evaluate, repeatable: synthetic[:PRESET] (presets: default, realistic, dynamic, "
-    "degenerate_straight, sparse16), kitti:SEQ (KITTI odometry sequence under --root), kitti:DIR (a KITTI "
-    "odometry sequence folder .../sequences/XX), kitti-raw:DRIVE_DIR (--root: optional calibration folder), "
-    "folder:DIR (generic format); default: synthetic:default"
+    "degenerate_straight, sparse16, traffic, straight_fast), kitti:SEQ (KITTI odometry sequence under --root), "
+    "kitti:DIR (a KITTI odometry sequence folder .../sequences/XX), kitti-raw:DRIVE_DIR (--root: optional "
+    "calibration folder), kitti360:ROOT (KITTI-360 in its own layout), folder:DIR (generic format); "
+    "default: synthetic:default"
 )
 
 
@@ -44,7 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--root", type=Path, default=None,
                    help="KITTI odometry root holding sequences/XX for kitti:SEQ (default: $KITTI_ODOMETRY_ROOT), "
                         "or the calibration folder of kitti-raw drives")
-    p.add_argument("--camera", default="cam2", choices=["cam2", "cam3"], help="KITTI camera to calibrate")
+    p.add_argument("--camera", default=None, choices=["cam0", "cam1", "cam2", "cam3"],
+                   help="camera to calibrate (default: KITTI cam2, KITTI-360 cam0)")
     p.add_argument("--frames", default=None,
                    help="frame selection start:stop:step applied to every dataset, e.g. 0:40:1 (default: all)")
     p.add_argument("--starts", type=int, default=EvalConfig.n_starts, metavar="K",

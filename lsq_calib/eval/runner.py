@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..app import open_sequence, prepare_out_dir, with_odometry_poses, write_json
+from ..app import default_camera, open_sequence, prepare_out_dir, with_odometry_poses, write_json
 from ..calibrate import CalibrationResult, calibrate
 from ..config import CalibrationConfig
 from ..config_file import apply_overrides
@@ -97,7 +97,8 @@ def open_spec(spec: DatasetSpec, config: EvalConfig) -> Sequence:
 
         synthetic = apply_overrides(PRESETS[spec.preset or "default"], dict(config.synthetic_overrides), "synthetic")
     return open_sequence(spec.kind, synthetic=synthetic, root=spec.root, seq=spec.seq, path=spec.path,
-                         camera=config.camera, frames=config.frames, name=f"dataset '{spec.text}'",
+                         camera=config.camera or default_camera(spec.kind), frames=config.frames,
+                         name=f"dataset '{spec.text}'",
                          need_ground_truth=True)
 
 

@@ -55,7 +55,8 @@ def parse_dataset_spec(text: str, root: Path | None = None) -> DatasetSpec:
 
     ``synthetic[:PRESET]`` (default preset ``default``); ``kitti:SEQ`` (sequence number, with
     ``root``) or ``kitti:DIR`` (a sequence folder ``.../sequences/XX``: root and number from the
-    path); ``kitti-raw:DRIVE_DIR`` (``root``: optional calibration folder); ``folder:DIR``.
+    path); ``kitti-raw:DRIVE_DIR`` (``root``: optional calibration folder); ``kitti360:ROOT``;
+    ``folder:DIR``.
 
     Raises
     ------
@@ -68,7 +69,7 @@ def parse_dataset_spec(text: str, root: Path | None = None) -> DatasetSpec:
     if kind not in DATASET_KINDS:
         raise ConfigError(f"dataset spec '{text}': unknown kind '{kind}'; use one of "
                           "synthetic[:PRESET], kitti:SEQ (with --root) or kitti:SEQUENCE_DIR, "
-                          "kitti-raw:DRIVE_DIR, folder:DIR")
+                          "kitti-raw:DRIVE_DIR, kitti360:ROOT, folder:DIR")
     if kind == "synthetic":
         preset = arg or "default"
         if preset not in PRESETS:
@@ -78,6 +79,7 @@ def parse_dataset_spec(text: str, root: Path | None = None) -> DatasetSpec:
     if not arg:
         what = {"kitti": "a sequence number (kitti:05, with --root) or a sequence folder",
                 "kitti-raw": "the drive folder (kitti-raw:.../2011_09_26_drive_0060_sync)",
+                "kitti360": "the KITTI-360 root (kitti360:ROOT, holding calibration/ and data_2d_raw/)",
                 "folder": "the folder (folder:DIR)"}[kind]
         raise ConfigError(f"dataset spec '{text}' needs {what}")
     if kind == "kitti":
@@ -85,6 +87,8 @@ def parse_dataset_spec(text: str, root: Path | None = None) -> DatasetSpec:
             return DatasetSpec(text, kind, seq=arg, root=root)
         seq_dir = Path(arg)
         return DatasetSpec(text, kind, seq=seq_dir.name, root=seq_dir.parent.parent)
+    if kind == "kitti360":
+        return DatasetSpec(text, kind, root=Path(arg))
     return DatasetSpec(text, kind, root=root if kind == "kitti-raw" else None, path=Path(arg))
 
 
@@ -110,7 +114,7 @@ class EvalConfig:
     datasets : dataset specs (:func:`parse_dataset_spec`), e.g. ``("synthetic:default", "kitti:05")``.
     root : KITTI odometry root for ``kitti:SEQ`` specs (default ``$KITTI_ODOMETRY_ROOT``), or the
         calibration folder of ``kitti-raw`` specs.
-    camera : KITTI camera (``"cam2"``).
+    camera : camera to calibrate (``None``: the kind's default, :func:`lsq_calib.app.default_camera`).
     frames : frame selection ``"start:stop:step"`` applied to every dataset (``None``: all).
     n_starts : K, seeded random starts per perturbation size.
     perturbations : ``(degrees, metres)`` exact initial errors of the random starts.
@@ -132,7 +136,7 @@ class EvalConfig:
 
     datasets: tuple[str, ...] = ("synthetic:default",)
     root: Path | None = None
-    camera: str = "cam2"
+    camera: str | None = None
     frames: str | None = None
     n_starts: int = 5
     perturbations: tuple[tuple[float, float], ...] = ((2.0, 0.2),)
