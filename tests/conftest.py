@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 KITTI_SAMPLE_ENV = "LSQ_CALIB_KITTI_SAMPLE"
+KITTI360_SAMPLE_ENV = "LSQ_CALIB_KITTI360_SAMPLE"
 
 
 @pytest.fixture
@@ -24,6 +25,18 @@ def kitti_sample() -> Path:
     path = Path(root)
     if not (path / "sequences" / "00" / "calib.txt").is_file():
         pytest.skip(f"{KITTI_SAMPLE_ENV}={root} does not hold sequences/00/calib.txt")
+    return path
+
+
+@pytest.fixture(scope="session")
+def kitti360_sample() -> Path:
+    """The shared KITTI-360 excerpt (holds ``calibration/``, ``data_2d_raw/``, ``data_3d_raw/``); skips when absent."""
+    root = os.environ.get(KITTI360_SAMPLE_ENV)
+    if not root:
+        pytest.skip(f"real KITTI-360 excerpt not configured: set {KITTI360_SAMPLE_ENV} to the kitti360_excerpt folder")
+    path = Path(root)
+    if not (path / "calibration").is_dir():
+        pytest.skip(f"{KITTI360_SAMPLE_ENV}={root} does not hold calibration/")
     return path
 
 

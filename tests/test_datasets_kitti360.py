@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import logging
-import os
 import shutil
 from pathlib import Path
 
@@ -15,8 +14,6 @@ from lsq_calib.datasets.registry import open_dataset
 from lsq_calib.errors import ConfigError, InputError
 from lsq_calib.geometry import se3_from_rt
 
-KITTI360_SAMPLE_ENV = "LSQ_CALIB_KITTI360_SAMPLE"
-
 #: T_rect00_velo of the excerpt, as its README prints it.
 README_GT = np.array([
     [0.0436118536, -0.9990378964, -0.0045044689, 0.2631825582],
@@ -26,16 +23,6 @@ README_GT = np.array([
 ])
 
 
-@pytest.fixture(scope="module")
-def kitti360_sample() -> Path:
-    """The shared KITTI-360 excerpt (holds calibration/, data_2d_raw/, data_3d_raw/); skips when absent."""
-    root = os.environ.get(KITTI360_SAMPLE_ENV)
-    if not root:
-        pytest.skip(f"real KITTI-360 excerpt not configured: set {KITTI360_SAMPLE_ENV} to the kitti360_excerpt folder")
-    path = Path(root)
-    if not (path / "calibration").is_dir():
-        pytest.skip(f"{KITTI360_SAMPLE_ENV}={root} does not hold calibration/")
-    return path
 
 
 # ------------------------------------------------------------------------------------ real excerpt

@@ -122,19 +122,25 @@ def require_matrix(values: dict[str, np.ndarray], key: str, shape: tuple[int, ..
     return arr.reshape(shape)
 
 
+def read_pose_rows(path: Path, n_numbers: int, layout: str) -> np.ndarray:
+    """(N, n_numbers) finite rows of a text pose file, or :class:`InputError` naming the file."""
+    try:
+        rows = np.loadtxt(path, dtype=float, ndmin=2)
+    except ValueError as exc:
+        raise InputError(path, f"cannot parse poses ({exc})") from None
+    if rows.shape[1] != n_numbers:
+        raise InputError(path, f"each pose line needs {n_numbers} numbers ({layout}), found {rows.shape[1]}")
+    if not np.all(np.isfinite(rows)):
+        raise InputError(path, "poses contain NaN or infinite values")
+    return rows
+
+
 def read_poses_txt(path: str | Path) -> np.ndarray:
     """Read a KITTI pose file: one row-major 3x4 matrix per line. Returns (N, 4, 4)."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "pose file not found")
-    try:
-        rows = np.loadtxt(path, dtype=float, ndmin=2)
-    except ValueError as exc:
-        raise InputError(path, f"cannot parse poses ({exc})") from None
-    if rows.shape[1] != 12:
-        raise InputError(path, f"each pose line needs 12 numbers (3x4 row-major), found {rows.shape[1]}")
-    if not np.all(np.isfinite(rows)):
-        raise InputError(path, "poses contain NaN or infinite values")
+    rows = read_pose_rows(path, 12, "3x4 row-major")
     T = np.tile(np.eye(4), (len(rows), 1, 1))
     T[:, :3, :4] = rows.reshape(-1, 3, 4)
     return T

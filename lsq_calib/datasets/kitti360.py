@@ -49,7 +49,7 @@ from ..camera import Camera
 from ..errors import ConfigError, InputError
 from ..geometry import is_rigid
 from .base import Sequence
-from .io import read_key_value_file, read_velodyne_bin, require_matrix
+from .io import read_key_value_file, read_pose_rows, read_velodyne_bin, require_matrix
 from .kitti import IMAGE_SUFFIXES, anchor_first, image_size, list_files
 from .kitti_raw import read_raw_timestamps
 
@@ -239,14 +239,7 @@ def read_kitti360_timestamps(path: Path, frame_ids: np.ndarray, n_files: int, fi
 
 def read_kitti360_poses(path: Path) -> dict[int, np.ndarray]:
     """``{frame: T_world_imu (4, 4)}`` from a KITTI-360 ``poses.txt`` (``frame`` then 12 numbers a line)."""
-    try:
-        rows = np.loadtxt(path, dtype=float, ndmin=2)
-    except ValueError as exc:
-        raise InputError(path, f"cannot parse poses ({exc})") from None
-    if rows.shape[1] != 13:
-        raise InputError(path, f"each pose line needs 13 numbers (frame, then 3x4 row-major), found {rows.shape[1]}")
-    if not np.all(np.isfinite(rows)):
-        raise InputError(path, "poses contain NaN or infinite values")
+    rows = read_pose_rows(path, 13, "frame, then 3x4 row-major")
     if np.any(rows[:, 0] != np.round(rows[:, 0])) or np.any(rows[:, 0] < 0):
         raise InputError(path, "the first number of each pose line must be a frame number")
     T = np.tile(np.eye(4), (len(rows), 1, 1))
