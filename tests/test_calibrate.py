@@ -17,6 +17,7 @@ from lsq_calib.geometry import se3_inverse
 from lsq_calib.metrics import calibration_error, perturb_extrinsic
 from lsq_calib.proxy import build_proxy
 from lsq_calib.schedule import edges_only
+from lsq_calib.verdict import StartUncertainty
 
 
 def with_schedule(config: C.CalibrationConfig, **fields) -> C.CalibrationConfig:
@@ -118,19 +119,21 @@ def test_edge_switch_adds_or_removes_its_term(tiny) -> None:
 
 @pytest.mark.slow
 def test_synthetic_default_converges_from_2_deg_20_cm() -> None:
-    """Issue 5: from 10 seeded starts at exactly 2 deg / 0.2 m on the synthetic default, every run
+    """Issue 5: from 6 seeded starts at exactly 2 deg / 0.2 m on the synthetic default, every run
     ends within 0.1 deg and 2 cm (about 4.5 minutes each here; README "Calibration results")."""
     seq = load_synthetic()
-    errors = []
-    for seed in range(10):
+    errors, statuses = [], []
+    for seed in range(6):  # 10 measured before (docs/results.md); 6 keep CI within its time
         T_init = perturb_extrinsic(seq.T_cam_lidar_gt, 2.0, 0.2, np.random.default_rng(seed))
-        res = C.calibrate(seq, C.CalibrationConfig(), T_init)
-        print(f"seed {seed}: E_r {res.error.rotation_deg:.3f} deg, E_t {res.error.translation_m:.4f} m, "
+        res = C.calibrate(seq, C.CalibrationConfig(), T_init, start_uncertainty=StartUncertainty(2.0, 0.2))
+        statuses.append((res.status, res.verdict.reasons))
+        print(f"seed {seed}: {res.status}, E_r {res.error.rotation_deg:.3f} deg, E_t {res.error.translation_m:.4f} m, "
               f"sigma {np.round(res.std_translation_m, 4)} m {np.round(res.std_rotation_deg, 3)} deg, "
               f"{res.timings_s['total']:.0f} s")
         errors.append((res.error.rotation_deg, res.error.translation_m))
     e = np.array(errors)
     assert np.all(e[:, 0] < 0.1) and np.all(e[:, 1] < 0.02), e
+    assert all(status == "calibrated" for status, _ in statuses), statuses  # good data is not flagged
 
 
 def test_edge_term_needs_edges_on_enough_structures(tiny) -> None:

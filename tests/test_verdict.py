@@ -148,3 +148,20 @@ def test_terms_disagree_beyond_the_agreement_thresholds() -> None:
     assert worse is not None and worse.kind == FindingKind.TERMS_DISAGREE and worse.data["moved_m"] == 0.20
     assert terms_disagree(AGREE_DEG + 0.01, 0.0) is not None and terms_disagree(0.0, AGREE_M + 0.01) is not None
     assert judge([worse], {}).status == Status.FAILED
+
+
+def test_cli_exits_6_for_a_run_that_walks_off_and_still_writes_its_files(tmp_path) -> None:
+    """The tiny scene from 1 deg / 5 cm, stated to be within 0.05 deg / 5 mm: every image stage
+    walks beyond that and is undone; the run is failed, exit code 6, its files written."""
+    import json
+
+    from conftest import TINY_CONFIG
+
+    from lsq_calib.cli import main
+
+    out = tmp_path / "walked"
+    code = main(["--config", str(TINY_CONFIG), "--init", "perturb:1,0.05", "--seed", "3",
+                 "--init-uncertainty", "0.05,0.005", "--out", str(out)])
+    result = json.loads((out / "result.json").read_text())
+    assert code == 6 and result["status"] == "failed"
+    assert any("beyond its stated uncertainty" in r for r in result["verdict"]["reasons"])
