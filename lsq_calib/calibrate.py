@@ -93,6 +93,10 @@ RENDERED_PHOTOMETRIC_PIXELS = 3000
 RENDERED_TILE_PX = 32
 #: weight of the exposure gauge (holds one frame's exposure at gain 1, bias 0)
 EXPOSURE_GAUGE_WEIGHT = 1e3
+#: edge term: expected point-to-edge distance noise and the distance field's clip (its capture
+#: range), px of the level (at the truth on the KITTI sample and the synthetic default, a 40 px
+#: clip gave one convex basin over +-3 deg on every axis; 10 px keeps far edges from pulling)
+SIGMA_EDGE_PX, EDGE_MAX_PX = 2.0, 10.0
 #: keyframe motion: a turn of 1 deg counts as a move of this many metres (a 0.1 m move and a
 #: 1 deg turn shift the image of a point 5.7 m away alike)
 KEYFRAME_M_PER_DEG = 0.1
@@ -314,7 +318,7 @@ def level_terms(level: LevelData, proxy: GaussianProxy, config: CalibrationConfi
     img, robust = config.image, config.robust
     terms: dict[str, Term] = {}
     widen = 1.0 / level.scale
-    max_px = img.edge_max_px * widen
+    max_px = EDGE_MAX_PX * widen
     frames = []
     for t, (points, image_edges) in ((int(t), level.data.edges[int(t)]) for t in level.frames
                                      if level.data.edge_term and int(t) in level.data.edges):
@@ -324,7 +328,7 @@ def level_terms(level: LevelData, proxy: GaussianProxy, config: CalibrationConfi
                                     level.T_world_lidar[t]))
     if frames:
         edge_block = EdgeAlignmentResidual(level.data.camera, frames, max_px, group_cell_m=config.covariance.cell_m)
-        terms[EDGE_ALIGNMENT] = Term(edge_block, weight=np.sqrt(img.weight_edge) / (img.sigma_edge_px * widen),
+        terms[EDGE_ALIGNMENT] = Term(edge_block, weight=np.sqrt(img.weight_edge) / (SIGMA_EDGE_PX * widen),
                                      loss=robust.loss, f_scale=robust.f_scale, name=EDGE_ALIGNMENT)
     if config.experimental.rendered_photometric:
         photo_block = PhotometricResidual(proxy, level.camera, level.T_world_lidar, level.photometric_samples(rng),
@@ -346,7 +350,7 @@ def photo_consistency_terms(level: LevelData, proxy: GaussianProxy, blocks: dict
     frames = [int(t) for t in level.frames]
     obs = select_observations(current, level.camera, {t: values[EXTRINSIC] @ T_lidar_world[t] for t in frames},
                               {t: level.images[t] for t in frames}, img.gaussians, rng, min_views=img.min_views,
-                              min_gradient=img.min_gradient, depth_margin=VSM_TAU, priority=priority,
+                              depth_margin=VSM_TAU, priority=priority,
                               edge_window_px=contour_window)
     if obs.n_gaussians < MIN_OBSERVED_GAUSSIANS:
         raise DegenerateError(f"only {obs.n_gaussians} Gaussians are seen in {img.min_views} frames "

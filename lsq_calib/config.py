@@ -124,11 +124,8 @@ class ImageConfig:
     sigma_intensity : expected photometric noise, intensity units (images in [0, 1]).
     gaussians : Gaussians drawn per round for photo-consistency (weighted by image gradient).
     min_views : frames a drawn Gaussian must be seen in.
-    min_gradient : image gradient below which a Gaussian carries no signal, intensity per pixel.
     edges : the LiDAR depth edges of each frame's scan against the image's Canny edges.
     weight_edge : weight of the edge term relative to photo-consistency (a lambda, unitless).
-    sigma_edge_px : expected point-to-edge distance noise, pixels of the level.
-    edge_max_px : clip of the edge distance field (its capture range), pixels of the level.
     edge_min_cells : the edge term is used only when the LiDAR depth edges in view lie in at
         least this many world cells (of ``covariance.cell_m``); otherwise it is switched off and
         the result records that decision.
@@ -137,20 +134,14 @@ class ImageConfig:
     sigma_intensity: float = 0.03
     gaussians: int = 20000
     min_views: int = 3
-    min_gradient: float = 0.02
     edges: bool = True
     weight_edge: float = 100.0
-    sigma_edge_px: float = 2.0
-    edge_max_px: float = 10.0
     edge_min_cells: int = 10
 
     def __post_init__(self) -> None:
-        for name in ("sigma_intensity", "sigma_edge_px", "edge_max_px"):
-            _check("image", name, _positive(getattr(self, name)), "a number > 0", getattr(self, name))
+        _check("image", "sigma_intensity", _positive(self.sigma_intensity), "a number > 0", self.sigma_intensity)
         _check("image", "gaussians", _count(self.gaussians, 10), "an integer >= 10", self.gaussians)
         _check("image", "min_views", _count(self.min_views, 2), "an integer >= 2", self.min_views)
-        _check("image", "min_gradient", _finite(self.min_gradient) and self.min_gradient >= 0, "a number >= 0",
-               self.min_gradient)
         _check("image", "edges", isinstance(self.edges, bool), "true or false", self.edges)
         _check("image", "weight_edge", _finite(self.weight_edge) and self.weight_edge >= 0, "a number >= 0",
                self.weight_edge)

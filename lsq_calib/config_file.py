@@ -62,11 +62,8 @@ MOVED: dict[str, str] = {
     "sigma_intensity": "image.sigma_intensity",
     "consistency_gaussians": "image.gaussians",
     "consistency_min_views": "image.min_views",
-    "consistency_min_gradient": "image.min_gradient",
     "edge_alignment": "image.edges",
     "weight_edge": "image.weight_edge",
-    "sigma_edge_px": "image.sigma_edge_px",
-    "edge_max_px": "image.edge_max_px",
     "edge_min_cells": "image.edge_min_cells",
     "loss": "robust.loss",
     "f_scale": "robust.f_scale",
@@ -98,7 +95,7 @@ REMOVED: dict[str, str] = {
     **{name: _INTERNAL for name in (
         "consistency_max_depth_ratio", "photometric_pixels", "weight_sparse_depth", "weight_dense_depth",
         "vsm_beta", "vsm_tau", "appearance_prefit_iterations", "min_diagonal", "geometry_initial_lambda",
-        "appearance_solver", "covariance_tile_px")},
+        "appearance_solver", "covariance_tile_px", "consistency_min_gradient", "sigma_edge_px", "edge_max_px")},
 }
 
 

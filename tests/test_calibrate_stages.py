@@ -90,8 +90,8 @@ def test_config_rejects_bad_values_naming_the_field() -> None:
         ScheduleConfig(pyramid_scales=())
     with pytest.raises(ConfigError, match="schedule.max_rounds"):
         ScheduleConfig(max_rounds=2.7)  # type: ignore[arg-type]
-    with pytest.raises(ConfigError, match="image.sigma_edge_px"):
-        ImageConfig(sigma_edge_px=0.0)
+    with pytest.raises(ConfigError, match="image.sigma_intensity"):
+        ImageConfig(sigma_intensity=0.0)
     with pytest.raises(ConfigError, match="depth.sigma_inv_depth"):
         DepthConfig(sigma_inv_depth=float("nan"))
     assert CalibrationConfig(depth=DepthConfig(dense=False)).active_terms == (
@@ -103,7 +103,7 @@ def test_configuration_is_small_and_documented() -> None:
     from lsq_calib import config as cfg
 
     names = cfg.user_fields()
-    assert len(names) <= 34, names
+    assert len(names) <= 31, names
     for dotted in names:
         group, _, name = dotted.rpartition(".")
         owner = getattr(CalibrationConfig(), group) if group else CalibrationConfig()
