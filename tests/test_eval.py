@@ -263,6 +263,10 @@ def test_config_validation_and_dataset_specs() -> None:
     spec = E.parse_dataset_spec("kitti:/data/odometry/sequences/07")
     assert (spec.root, spec.seq, spec.label) == (Path("/data/odometry"), "07", "kitti:odometry/07")
     assert E.parse_dataset_spec("kitti:5", Path("/r")).root == Path("/r")
+    k360 = E.parse_dataset_spec("kitti360:/data/kitti360_excerpt")
+    assert (k360.kind, k360.root, k360.label) == ("kitti360", Path("/data/kitti360_excerpt"), "kitti360:kitti360_excerpt")
+    with pytest.raises(ConfigError, match="KITTI-360 root"):
+        E.parse_dataset_spec("kitti360")
     base = CalibrationConfig()
     assert E.EvalConfig().ablation_config("base") == replace(base, schedule=replace(base.schedule, decoupled=False),
                                                              depth=replace(base.depth, dense=False))

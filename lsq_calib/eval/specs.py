@@ -41,12 +41,14 @@ class DatasetSpec:
     @property
     def label(self) -> str:
         """Short name for the tables: ``synthetic:default``, ``kitti:05``, ``kitti:<root name>/00``,
-        ``kitti-raw:<drive>``, ``folder:<name>``."""
+        ``kitti-raw:<drive>``, ``kitti360:<root name>``, ``folder:<name>``."""
         if self.kind == "synthetic":
             return f"synthetic:{self.preset}"
         if self.kind == "kitti":
             from_path = not self.text.partition(":")[2].strip().isdigit()
             return f"kitti:{Path(self.root or '').name}/{self.seq}" if from_path else f"kitti:{self.seq}"
+        if self.kind == "kitti360":
+            return f"kitti360:{Path(self.root or '').name}"
         return f"{self.kind}:{Path(self.path or '').name}"
 
 
