@@ -456,7 +456,7 @@ def _undo_if_walked_off(stage: Stage, level: LevelData, rnd: int, state: RunStat
     """Undo a stage that took the extrinsic beyond the start's stated uncertainty (a correct
     answer lies within it), and record that: the basin guard of every stage."""
     moved_deg, moved_m = _extrinsic_delta(ctx.T_cam_lidar_init, state.T_cam_lidar)
-    if not beyond_start(moved_deg, moved_m, ctx.start):
+    if not beyond_start(moved_deg, moved_m, ctx.start, rotation_only=stage.rotation_only):
         return
     finest = level.scale == max(ctx.config.schedule.pyramid_scales)
     kind = FindingKind.WALKED_OFF if finest else FindingKind.STAGE_UNDONE

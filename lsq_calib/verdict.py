@@ -23,6 +23,7 @@ Otherwise it is ``poorly_constrained`` when a finding flags a direction
 """
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from enum import Enum
@@ -33,6 +34,8 @@ from .findings import Finding, FindingKind, flagging
 
 #: a correct answer's own error (deg, m) on top of the start's stated uncertainty
 ESTIMATE_SLACK_DEG, ESTIMATE_SLACK_M = 0.5, 0.05
+#: typical depth of the structures whose edges a street scene's image holds, m
+EDGE_DEPTH_M = 10.0
 #: the end's edge distance may exceed the start's by this much before the run counts as worse, px
 EDGE_WORSE_SLACK_PX = 0.05
 #: runs from different starts agree when every pair is within these, deg and m
@@ -67,8 +70,6 @@ class StartUncertainty:
     translation_m: float
 
     def __post_init__(self) -> None:
-        import math
-
         for name in ("rotation_deg", "translation_m"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
@@ -80,9 +81,19 @@ class StartUncertainty:
 DEFAULT_START_UNCERTAINTY = StartUncertainty(10.0, 1.5)
 
 
-def beyond_start(moved_deg: float, moved_m: float, start: StartUncertainty) -> bool:
-    """Whether an extrinsic ``moved_deg`` / ``moved_m`` from the start lies beyond what the start allows."""
-    return moved_deg > start.rotation_deg + ESTIMATE_SLACK_DEG or moved_m > start.translation_m + ESTIMATE_SLACK_M
+def beyond_start(moved_deg: float, moved_m: float, start: StartUncertainty, rotation_only: bool = False) -> bool:
+    """Whether an extrinsic ``moved_deg`` / ``moved_m`` from the start lies beyond what the start allows.
+
+    A stage that may only turn the camera (``rotation_only``, the coarse edges-only levels) also
+    turns to make up for the start's translation error: at a depth of :data:`EDGE_DEPTH_M` a
+    translation of ``t`` looks like a turn of ``atan(t / depth)``, which its bound includes
+    (measured on the KITTI sample from 2 deg / 0.2 m starts: turns of 1.3-3.2 deg that bring
+    the rotation from 2.0 to 1.2-1.8 deg; bound 3.6 deg).
+    """
+    allowed_deg = start.rotation_deg + ESTIMATE_SLACK_DEG
+    if rotation_only:
+        allowed_deg += math.degrees(math.atan(start.translation_m / EDGE_DEPTH_M))
+    return moved_deg > allowed_deg or moved_m > start.translation_m + ESTIMATE_SLACK_M
 
 
 @dataclass(frozen=True)

@@ -48,6 +48,9 @@ def test_start_uncertainty_bounds_the_move() -> None:
     start = StartUncertainty(2.0, 0.2)
     assert not beyond_start(2.4, 0.24, start)  # within the statement plus the estimate's own error
     assert beyond_start(2.6, 0.0, start) and beyond_start(0.0, 0.26, start)
+    # a turn-only stage also makes up for the translation: 0.2 m at 10 m is 1.15 deg more
+    assert not beyond_start(3.21, 0.0, start, rotation_only=True)  # the KITTI sample's largest coarse turn
+    assert beyond_start(4.47, 0.0, start, rotation_only=True)  # a KITTI-360 coarse walk-off
     with pytest.raises(ConfigError):
         StartUncertainty(float("nan"), 0.2)
     with pytest.raises(ConfigError):
