@@ -25,6 +25,7 @@ from scipy.ndimage import minimum_filter
 
 from .camera import Camera
 from .datasets.base import Sequence
+from .dynamic import DynamicConfig, moving_points
 from .errors import ConfigError, InputError
 from .geometry import se3_inverse, so3_log, transform_points
 from .mapping import accumulate_scans
@@ -177,6 +178,12 @@ class ProxyConfig:
     color_depth_tolerance : a sample is visible when its depth is within this fraction of the
         z-buffer's nearest depth (plus one voxel).
     default_color : colour of Gaussians no image sees.
+    remove_moving_clusters : also drop the scan points of moving objects found by
+        :func:`lsq_calib.dynamic.moving_points` (clusters registered across neighbouring scans)
+        before the map is made; off by default (it costs ~2 s per scan). The free-space test
+        above is unchanged and still runs, on the full scans.
+    moving_clusters : settings of that detector; ``None``: its defaults with this config's
+        ``min_range`` and ``max_range``.
     """
 
     voxel_size: float = 0.10
@@ -197,8 +204,12 @@ class ProxyConfig:
     color_zbuffer_px: int = 4
     color_depth_tolerance: float = 0.05
     default_color: float = 0.5
+    remove_moving_clusters: bool = False
+    moving_clusters: DynamicConfig | None = None
 
     def __post_init__(self) -> None:
+        if self.moving_clusters is not None and not isinstance(self.moving_clusters, DynamicConfig):
+            raise ConfigError("moving_clusters must be a lsq_calib.dynamic.DynamicConfig or None")
         if self.voxel_size <= 0 or self.neighbours < 3 or not 0 < self.opacity_init < 1:
             raise ConfigError("voxel_size > 0, neighbours >= 3 and 0 < opacity_init < 1 are required")
         if not 0 < self.min_inplane_scale <= self.max_inplane_scale or self.normal_scale <= 0:
@@ -357,6 +368,18 @@ def project_colors(
     return colors, n_seen
 
 
+def _without_moving_clusters(sequence: Sequence, scans: list[np.ndarray], T_world_lidar: np.ndarray,
+                             config: ProxyConfig) -> tuple[list[np.ndarray], int]:
+    """The scans less the points of moving clusters (:func:`lsq_calib.dynamic.moving_points`),
+    and how many points that removed."""
+    dyn_config = config.moving_clusters or DynamicConfig(min_range=config.min_range, max_range=config.max_range)
+    times = np.asarray(sequence.timestamps, dtype=float)
+    masks = moving_points(scans, T_world_lidar, dyn_config, times=times - times[0])
+    n_moving = int(sum(int(m.sum()) for m in masks))
+    log.info("proxy: %d scan points on moving clusters removed", n_moving)
+    return [s[~m] for s, m in zip(scans, masks)], n_moving
+
+
 @dataclass(frozen=True)
 class ProxyStats:
     """What :func:`build_proxy` did (counts)."""
@@ -365,6 +388,7 @@ class ProxyStats:
     n_dynamic_removed: int
     n_gaussians: int
     n_colored: int
+    n_moving_points_removed: int = 0  # scan points of moving clusters (remove_moving_clusters)
 
 
 @overload
@@ -407,7 +431,10 @@ def build_proxy(
     if sequence.camera.has_distortion:
         raise ConfigError("build_proxy needs undistorted images (a camera without distortion)")
     scans = [sequence.scan(i) for i in range(n)]
-    p_world = accumulate_scans(scans, T_world_lidar, voxel_size=config.voxel_size,
+    map_scans, n_moving = scans, 0
+    if config.remove_moving_clusters and n > 1:  # opt-in (issue 16); the default path is unchanged
+        map_scans, n_moving = _without_moving_clusters(sequence, scans, T_world_lidar, config)
+    p_world = accumulate_scans(map_scans, T_world_lidar, voxel_size=config.voxel_size,
                                min_range=config.min_range, max_range=config.max_range)
     n_map = len(p_world)
     if n_map < config.neighbours:
@@ -431,6 +458,6 @@ def build_proxy(
         colors=colors,
         exposure=np.tile([1.0, 0.0], (n, 1)),
     )
-    stats = ProxyStats(n_map, n_dyn, G, int((n_seen > 0).sum()))
+    stats = ProxyStats(n_map, n_dyn, G, int((n_seen > 0).sum()), n_moving)
     log.info("proxy: %d map voxels, %d dynamic removed, %d Gaussians, %d coloured", n_map, n_dyn, G, stats.n_colored)
     return (proxy, stats) if return_stats else proxy
