@@ -21,7 +21,7 @@ changes (measured: runs walked 0.7-4 degrees in roll on the real KITTI sample). 
 one scan in its own image constrain every axis without any motion.
 
 It touches only ``T_cam_lidar``: geometry and appearance are untouched, so gradient decoupling
-holds. Residuals are unweighted pixels; the term's weight is ``1 / sigma_edge_px``.
+holds. Residuals are unweighted pixels; the term's weight is ``sqrt(weight_edge) / SIGMA_EDGE_PX`` (:mod:`lsq_calib.calibrate`).
 """
 from __future__ import annotations
 
