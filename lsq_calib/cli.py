@@ -27,7 +27,8 @@ EXIT_CODES_HELP = (
     "exit codes: 0 calibrated, 1 other error, 2 bad input file or folder, 3 bad option, "
     "4 degenerate data, or a poorly_constrained result: an unobserved or poorly constrained "
     "direction (the result files are written first), 5 diverged, 6 a failed result: the run walked "
-    "off, the edges ended worse than they started, or the starts disagree (files written first), "
+    "off, the edges ended worse than they started, the edge term alone moves the answer away, or the "
+    "starts disagree (files written first), "
     "130 interrupted. "
     "The evaluation harness: lsq-calib eval --help."
 )
