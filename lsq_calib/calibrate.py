@@ -2,12 +2,14 @@
 
 The schedule (pyramid levels, rounds, stages, and which terms and blocks each stage has) is
 data, built by :func:`lsq_calib.schedule.build_schedule`; this module prepares what the stages
-read (frames, level images, edge features), builds each stage's residual terms, runs the stages,
-and assembles the result: the extrinsic, its covariance with the geometry and appearance
-marginalised, the geometric-support check and typed findings (:mod:`lsq_calib.findings`).
+read (keyframes chosen by motion, level images, edge features), builds each stage's residual
+terms, runs the stages, and assembles the result: the extrinsic, its covariance with the geometry
+and appearance marginalised, the geometric-support check, typed findings
+(:mod:`lsq_calib.findings`) and the verdict (:mod:`lsq_calib.verdict`).
 
 Every stage draws its random samples from its own generator, seeded from ``(seed, level, round,
-stage)``, so a stage's samples do not depend on what earlier stages drew.
+stage)``, so a stage's samples do not depend on what earlier stages drew. A stage that takes the
+extrinsic beyond the start's stated uncertainty is undone (the basin guard).
 """
 from __future__ import annotations
 
