@@ -9,9 +9,9 @@ apart (no parallax between them), and a stop at a traffic light gets several cop
    ``min_translation_m`` **or** turned at least ``min_rotation_deg`` since the last kept frame
    (a stop, identical poses, adds nothing; a frame must have moved or turned by a non-zero amount
    even when both thresholds are 0);
-2. when more than ``max_frames`` frames pass, keeps ``max_frames`` of them spread evenly along the
-   cumulative motion (arc length of the LiDAR origin plus the turned angle converted to metres,
-   see :func:`rotation_equivalent_m_per_deg`), always keeping the first and the last that passed;
+2. when more than ``max_frames`` frames pass, keeps ``max_frames`` of them spread evenly over
+   those candidates, always keeping the first and the last (a steady drive, where every frame
+   passes, keeps the even index spread; a stop and a crawl are thinned by step 1 first);
 3. when fewer than 2 frames pass (a parked car, or a stretch shorter than the thresholds), falls
    back to the old even index spread capped at ``max_frames``; :attr:`Excitation.selection` is
    then ``"index"`` and :attr:`Excitation.path_length_m` shows how little the LiDAR moved
@@ -179,23 +179,6 @@ def _threshold_walk(T: np.ndarray, min_translation_m: float, min_rotation_deg: f
     return kept
 
 
-def _spread_along(positions: np.ndarray, count: int) -> np.ndarray:
-    """Indices into increasing ``positions`` of ``count`` entries nearest to ``count`` even targets
-    from the first to the last position; distinct, increasing, first and last included; a tie
-    goes to the lower index."""
-    n = positions.size
-    targets = np.linspace(positions[0], positions[-1], count)
-    chosen = np.empty(count, dtype=int)
-    chosen[0], chosen[-1] = 0, n - 1
-    lo = 1
-    for j in range(1, count - 1):
-        hi = n - (count - j)  # leave room for the count - 1 - j entries after this one
-        window = positions[lo:hi + 1]
-        chosen[j] = lo + int(np.argmin(np.abs(window - targets[j])))
-        lo = chosen[j] + 1
-    return chosen
-
-
 def select_keyframes(T_world_lidar: np.ndarray, max_frames: int,
                      min_translation_m: float = DEFAULT_MIN_TRANSLATION_M,
                      min_rotation_deg: float = DEFAULT_MIN_ROTATION_DEG) -> Excitation:
@@ -227,10 +210,9 @@ def select_keyframes(T_world_lidar: np.ndarray, max_frames: int,
     origins, R = T[:, :3, 3], T[:, :3, :3]
     m_per_deg = rotation_equivalent_m_per_deg(min_translation_m, min_rotation_deg)
 
-    # frame-to-frame steps of the whole sequence, and the motion-equivalent arc length
+    # frame-to-frame steps of the whole sequence
     step_m = np.linalg.norm(np.diff(origins, axis=0), axis=1)
     step_deg = rotation_angle_deg(np.swapaxes(R[:-1], 1, 2) @ R[1:])
-    arc_m = np.concatenate([[0.0], np.cumsum(step_m + m_per_deg * step_deg)])
 
     candidates = _threshold_walk(T, min_translation_m, min_rotation_deg)
     if len(candidates) < 2:
@@ -239,7 +221,9 @@ def select_keyframes(T_world_lidar: np.ndarray, max_frames: int,
     else:
         frames = np.asarray(candidates, dtype=int)
         if frames.size > max_frames:
-            frames = frames[_spread_along(arc_m[frames], max_frames)]
+            # evenly over the candidates: a normal drive (every frame a candidate) keeps the index
+            # spread, while a stop (no candidates) and a crawl (every k-th frame) are thinned first
+            frames = frames[even_index_frames(frames.size, max_frames)]
         selection = "motion"
 
     spacing_m = np.concatenate([[0.0], np.linalg.norm(np.diff(origins[frames], axis=0), axis=1)])

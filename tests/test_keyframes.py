@@ -91,18 +91,19 @@ def test_rotation_range_is_geodesic_and_path_counts_a_full_loop():
     assert exc.rotation_path_deg == pytest.approx(360.0)
 
 
-def test_budget_caps_the_count_and_keeps_first_and_last():
-    # uneven speed: slow then fast; the budget spreads along the path, not the index
-    x_m = np.concatenate([np.arange(100) * 0.6, 60.0 + np.arange(1, 101) * 3.0])  # 0..360 m
-    T_world_lidar = drive(x_m)
-    exc = select_keyframes(T_world_lidar, max_frames=10, min_translation_m=0.5, min_rotation_deg=5.0)
+def test_budget_spreads_over_the_candidates_and_keeps_first_and_last():
+    # a crawl (0.3 m per frame: every second frame passes 0.5 m) then a drive (3 m per frame)
+    x_m = np.concatenate([np.arange(100) * 0.3, 30.0 + np.arange(1, 101) * 3.0])
+    exc = select_keyframes(drive(x_m), max_frames=10, min_translation_m=0.5, min_rotation_deg=5.0)
+    candidates = np.array(list(range(0, 100, 2)) + list(range(100, 200)))
+    assert exc.n_candidates == candidates.size == 150
     frames = np.array(exc.frames)
-    assert exc.n_candidates == 200 and frames.size == 10
-    assert frames[0] == 0 and frames[-1] == 199
-    assert np.all(np.diff(frames) > 0)
-    # targets every 40 m: the kept positions lie within half a step (<= 1.5 m) of them
-    np.testing.assert_allclose(x_m[frames], np.linspace(0.0, 360.0, 10), atol=1.5)
-    assert (x_m[frames] < 60.0).sum() == 2  # the slow first 60 m hold 1/6 of the path, not half
+    np.testing.assert_array_equal(frames, candidates[even_index_frames(150, 10)])
+    assert frames[0] == 0 and frames[-1] == 199 and np.all(np.diff(frames) > 0)
+    assert (x_m[frames] < 30.0).sum() == 3  # the crawl holds a third of the candidates, not half the frames
+    # a steady drive, every frame a candidate: exactly the even index spread
+    steady = select_keyframes(drive(np.arange(30) * 1.0), max_frames=20, min_translation_m=0.5, min_rotation_deg=5.0)
+    np.testing.assert_array_equal(steady.frames, even_index_frames(30, 20))
 
 
 def test_budget_of_two_keeps_first_and_last_candidate():
