@@ -88,7 +88,8 @@ class Excitation:
     n_candidates : frames that passed the thresholds, before the ``max_frames`` budget.
     selection : ``"motion"`` (chosen by the thresholds) or ``"index"`` (fewer than 2 frames
         passed: the even index spread; the caller should flag the run).
-    m_per_deg : the rotation-to-distance factor of the arc length used for the budget, m/deg.
+    m_per_deg : the ratio of the two thresholds (m per deg of turning), reported only: the budget
+        now spreads over the candidates, not along an arc length.
     """
 
     frames: tuple[int, ...]

@@ -16,28 +16,27 @@ def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
 
 
+def _shared_sample(env: str, what: str, folder: str, marker: str) -> Path:
+    """The folder ``$env`` names when it holds ``marker``; skips, saying why, otherwise."""
+    root = os.environ.get(env)
+    if not root:
+        pytest.skip(f"{what} not configured: set {env} to the {folder} folder")
+    path = Path(root)
+    if not (path / marker).exists():
+        pytest.skip(f"{env}={root} does not hold {marker}")
+    return path
+
+
 @pytest.fixture(scope="session")
 def kitti_sample() -> Path:
     """Root of the shared real KITTI sample (holds ``sequences/00``); skips when absent."""
-    root = os.environ.get(KITTI_SAMPLE_ENV)
-    if not root:
-        pytest.skip(f"real KITTI sample not configured: set {KITTI_SAMPLE_ENV} to the kitti_raw_2011_09_26_0060 folder")
-    path = Path(root)
-    if not (path / "sequences" / "00" / "calib.txt").is_file():
-        pytest.skip(f"{KITTI_SAMPLE_ENV}={root} does not hold sequences/00/calib.txt")
-    return path
+    return _shared_sample(KITTI_SAMPLE_ENV, "real KITTI sample", "kitti_raw_2011_09_26_0060", "sequences/00/calib.txt")
 
 
 @pytest.fixture(scope="session")
 def kitti360_sample() -> Path:
     """The shared KITTI-360 excerpt (holds ``calibration/``, ``data_2d_raw/``, ``data_3d_raw/``); skips when absent."""
-    root = os.environ.get(KITTI360_SAMPLE_ENV)
-    if not root:
-        pytest.skip(f"real KITTI-360 excerpt not configured: set {KITTI360_SAMPLE_ENV} to the kitti360_excerpt folder")
-    path = Path(root)
-    if not (path / "calibration").is_dir():
-        pytest.skip(f"{KITTI360_SAMPLE_ENV}={root} does not hold calibration/")
-    return path
+    return _shared_sample(KITTI360_SAMPLE_ENV, "real KITTI-360 excerpt", "kitti360_excerpt", "calibration")
 
 
 #: The tiny synthetic scene's config file (3 frames at quarter resolution; seconds per run).
