@@ -30,7 +30,8 @@ EXIT_CODES_HELP = (
     "off, the edges ended worse than they started, the edge term alone moves the answer away, or the "
     "starts disagree (files written first), "
     "130 interrupted. "
-    "The evaluation harness: lsq-calib eval --help."
+    "The evaluation harness: lsq-calib eval --help; many jobs on Dask: lsq-calib batch --help; "
+    "does an extrinsic in service still hold: lsq-calib check --help."
 )
 
 
@@ -126,6 +127,10 @@ def main(argv: list[str] | None = None) -> int:
         from . import diag
 
         return diag.main(argv[1:])
+    if argv and argv[0] in ("batch", "check"):
+        from .fleet import cli as fleet_cli
+
+        return fleet_cli.batch_main(argv[1:]) if argv[0] == "batch" else fleet_cli.check_main(argv[1:])
     try:
         args = build_parser().parse_args(argv)
     except SystemExit as exc:  # --help, --version (0) and usage errors (3)
