@@ -159,6 +159,5 @@ def _check(args: argparse.Namespace) -> int:
     result = check(sequence, T_service, config, run.calibration)
     write_json(out / "check.json", {**result.as_dict(), "extrinsic_file": str(args.extrinsic),
                                     "dataset": sequence.name, "pose_source": sequence.pose_source})
-    print(result.table())
-    print(f"{'results':<15}  {out / 'check.json'}")
+    print(result.table(results=str(out / "check.json")))
     return result.exit_code

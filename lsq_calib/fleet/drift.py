@@ -163,8 +163,8 @@ class CheckResult:
             "fit": None if self.calibration is None else result_dict(self.calibration),
         }
 
-    def table(self) -> str:
-        """The summary for the terminal."""
+    def table(self, results: str | None = None) -> str:
+        """The summary for the terminal (``results``: where ``check.json`` went)."""
         rows = [("verdict", self.verdict + "".join(f"; {r}" for r in self.reasons[:1])
                  + (f" (+{len(self.reasons) - 1} more)" if len(self.reasons) > 1 else ""))]
         c = self.change
@@ -177,7 +177,7 @@ class CheckResult:
                      ("1-sigma", "t [cm] " + " ".join(f"{100 * v:.2f}" for v in std[:3]) + "   rot [deg] "
                       + " ".join(f"{v:.3f}" for v in np.degrees(std[3:])))]
         rows += [("frames", f"{len(self.frame_ids)}: {', '.join(str(i) for i in self.frame_ids)}"),
-                 ("time", f"{self.time_s:.1f} s")]
+                 ("time", f"{self.time_s:.1f} s")] + ([("results", results)] if results else [])
         width = max(len(k) for k, _ in rows)
         return "\n".join(f"{k.ljust(width)}  {v}" for k, v in rows)
 
