@@ -25,10 +25,10 @@ import numpy as np
 from .camera import Camera
 from .config import CalibrationConfig
 from .covariance import EigenReport, block_covariance, eigen_report
-from .datasets.base import Sequence
+from .datasets.base import Sequence, SweepModel
+from .deskew import deskewed_sequence
 from .errors import ConfigError, DegenerateError
 from .features import (
-    canny_edges,
     contour_window_px,
     distance_field,
     edge_distance_px,
@@ -36,13 +36,14 @@ from .features import (
     lidar_edge_points,
     points_in_view,
     select_observations,
+    structure_edges,
 )
 from .findings import Finding, FindingKind
-from .geometry import rotation_angle_deg, se3_inverse, se3_log
+from .geometry import rotation_angle_deg, se3_inverse, se3_log, transform_points
 from .keyframes import Excitation, select_keyframes
 from .metrics import CalibrationError, calibration_error
 from .observability import GeometricSupport, extrinsic_information, geometric_support
-from .proxy import GaussianProxy, build_proxy
+from .proxy import GaussianProxy, build_proxy, moving_scan_points
 from .render import RenderConfig
 from .residuals import (
     EXTRINSIC,
@@ -225,6 +226,8 @@ class FrameData:
         term and for the verdict's edge distance.
     edge_term : whether the edge term is used (asked for, and enough structures in view).
     excitation : the motion the keyframes span (:func:`lsq_calib.keyframes.select_keyframes`).
+    moving : frame -> (K, 3) that scan's points on moving objects, LiDAR frame (empty unless
+        ``map.remove_moving_objects``); they occlude photo-consistency views.
     """
 
     camera: Camera
@@ -236,6 +239,7 @@ class FrameData:
     edges: dict[int, tuple[np.ndarray, np.ndarray]]
     edge_term: bool
     excitation: Excitation
+    moving: dict[int, np.ndarray] = field(default_factory=dict)
 
 
 class LevelData:
@@ -353,7 +357,8 @@ def photo_consistency_terms(level: LevelData, proxy: GaussianProxy, blocks: dict
     obs = select_observations(current, level.camera, {t: values[EXTRINSIC] @ T_lidar_world[t] for t in frames},
                               {t: level.images[t] for t in frames}, img.gaussians, rng, min_views=img.min_views,
                               depth_margin=VSM_TAU, priority=priority,
-                              edge_window_px=contour_window)
+                              edge_window_px=contour_window, occluders_world={
+                                  t: transform_points(level.T_world_lidar[t], p) for t, p in level.data.moving.items()})
     if obs.n_gaussians < MIN_OBSERVED_GAUSSIANS:
         raise DegenerateError(f"only {obs.n_gaussians} Gaussians are seen in {img.min_views} frames "
                               "with image texture: too little overlap between the LiDAR map and the images")
@@ -519,8 +524,9 @@ def _inputs(sequence: Sequence, T_cam_lidar_init: np.ndarray | None) -> tuple[np
 
 
 def load_frame_data(sequence: Sequence, T_world_lidar: np.ndarray, proxy: GaussianProxy,
-                    config: CalibrationConfig) -> FrameData:
-    """Keyframes chosen by motion, their grey images, scans and edge features at full resolution."""
+                    config: CalibrationConfig, moving: list[np.ndarray] | None = None) -> FrameData:
+    """Keyframes chosen by motion, their grey images, scans and edge features at full resolution;
+    ``moving``: per scan of the sequence, (M_t,) bool points on moving objects."""
     s = config.schedule
     excitation = select_keyframes(T_world_lidar, s.max_frames, s.keyframe_min_motion_m,
                                   s.keyframe_min_motion_m / KEYFRAME_M_PER_DEG)
@@ -529,10 +535,11 @@ def load_frame_data(sequence: Sequence, T_world_lidar: np.ndarray, proxy: Gaussi
              excitation.selection, excitation.path_length_m, excitation.rotation_range_deg)
     grays = {int(i): _gray(sequence.image(int(i))) for i in frames}
     scans = {int(i): sequence.scan(int(i)) for i in frames}
-    # the scans' depth edges and the images' Canny edges, both at full resolution
-    edges = {t: (lidar_edge_points(scans[t]), canny_edges(grays[t])) for t in scans}
+    # the scans' depth edges and the images' edges of structures (texture removed), at full resolution
+    edges = {t: (lidar_edge_points(scans[t]), structure_edges(grays[t])) for t in scans}
+    on_moving = {t: scans[t][moving[t], :3] for t in scans} if moving is not None else {}
     return FrameData(sequence.camera, T_world_lidar, frames, grays, scans, proxy.means, edges,
-                     config.image.edges_on, excitation)
+                     config.image.edges_on, excitation, on_moving)
 
 
 def decide_edge_term(data: FrameData, T_init: np.ndarray, config: CalibrationConfig) -> tuple[FrameData, Finding | None, dict]:
@@ -588,20 +595,28 @@ def calibrate(
     timings: dict[str, float] = {}
     T_init, T_world_lidar = _inputs(sequence, T_cam_lidar_init)
     say = progress or (lambda text: None)
+    deskew = config.map.deskew and sequence.sweep is not None
+    if deskew:
+        log.info("scans de-skewed from the LiDAR motion (%s)", sequence.sweep)
+        sequence = deskewed_sequence(sequence, T_world_lidar, cast(SweepModel, sequence.sweep))
 
     say("building the Gaussian proxy")
     t = time.perf_counter()
     proxy_config = config.proxy_config()
-    proxy = build_proxy(sequence, T_world_lidar, T_init, proxy_config)
+    moving = None
+    if config.map.remove_moving_objects and len(sequence) > 1:
+        moving = moving_scan_points(sequence, [sequence.scan(i) for i in range(len(sequence))], T_world_lidar,
+                                    proxy_config)
+    proxy = build_proxy(sequence, T_world_lidar, T_init, proxy_config, moving=moving)
     window, thickness = contour_window_px(proxy.means, proxy_config.neighbours)
     log.info("map surfaces %.1f mm thick (median): contour views dropped (%d px window)", 1e3 * thickness, window)
     timings["proxy"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    data, edge_finding, decisions = decide_edge_term(load_frame_data(sequence, T_world_lidar, proxy, config),
+    data, edge_finding, decisions = decide_edge_term(load_frame_data(sequence, T_world_lidar, proxy, config, moving),
                                                      T_init, config)
     schedule = build_schedule(config, edge_term=data.edge_term)
-    decisions.update(contour_window_px=window, map_thickness_m=thickness,
+    decisions.update(deskewed=deskew, contour_window_px=window, map_thickness_m=thickness,
                      pyramid_scales=[level.scale for level in schedule], frames=[int(f) for f in data.frames],
                      excitation=data.excitation.as_dict())
     timings["data"] = time.perf_counter() - t

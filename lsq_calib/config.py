@@ -204,14 +204,26 @@ class MapConfig:
     ----------
     voxel_size_m : one Gaussian per voxel of this edge, m.
     remove_dynamic : drop map points where other scans see free space (moving objects).
+    deskew : move each scan's points to where they lay at the frame's time, from the LiDAR's
+        motion (the poses) and the dataset's sweep model (:mod:`lsq_calib.deskew`); datasets
+        that state no sweep model (synthetic, already compensated) are used as stored.
+    remove_moving_objects : find moving objects as clusters registered across neighbouring scans
+        (:mod:`lsq_calib.dynamic`), leave their points out of the map, and drop the
+        photo-consistency views they occlude. Catches the vehicles alongside at a crawl that
+        the free-space test misses (it sees through nothing they left).
     """
 
     voxel_size_m: float = 0.10
     remove_dynamic: bool = True
+    deskew: bool = True
+    remove_moving_objects: bool = False
 
     def __post_init__(self) -> None:
         _check("map", "voxel_size_m", _positive(self.voxel_size_m), "a number > 0", self.voxel_size_m)
         _check("map", "remove_dynamic", isinstance(self.remove_dynamic, bool), "true or false", self.remove_dynamic)
+        _check("map", "deskew", isinstance(self.deskew, bool), "true or false", self.deskew)
+        _check("map", "remove_moving_objects", isinstance(self.remove_moving_objects, bool), "true or false",
+               self.remove_moving_objects)
 
 
 @dataclass(frozen=True)
@@ -259,7 +271,8 @@ class CalibrationConfig:
         """The proxy's component settings for this configuration."""
         from .proxy import ProxyConfig
 
-        return ProxyConfig(voxel_size=self.map.voxel_size_m, remove_dynamic=self.map.remove_dynamic, grayscale=True)
+        return ProxyConfig(voxel_size=self.map.voxel_size_m, remove_dynamic=self.map.remove_dynamic, grayscale=True,
+                           remove_moving_clusters=self.map.remove_moving_objects)
 
     @property
     def active_terms(self) -> tuple[str, ...]:

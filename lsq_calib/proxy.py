@@ -368,16 +368,15 @@ def project_colors(
     return colors, n_seen
 
 
-def _without_moving_clusters(sequence: Sequence, scans: list[np.ndarray], T_world_lidar: np.ndarray,
-                             config: ProxyConfig) -> tuple[list[np.ndarray], int]:
-    """The scans less the points of moving clusters (:func:`lsq_calib.dynamic.moving_points`),
-    and how many points that removed."""
+def moving_scan_points(sequence: Sequence, scans: list[np.ndarray], T_world_lidar: np.ndarray,
+                       config: ProxyConfig) -> list[np.ndarray]:
+    """Per scan, (M_t,) bool: the points on moving objects (:func:`lsq_calib.dynamic.moving_points`
+    with ``config.moving_clusters``, or its defaults at the proxy's range cut)."""
     dyn_config = config.moving_clusters or DynamicConfig(min_range=config.min_range, max_range=config.max_range)
     times = np.asarray(sequence.timestamps, dtype=float)
     masks = moving_points(scans, T_world_lidar, dyn_config, times=times - times[0])
-    n_moving = int(sum(int(m.sum()) for m in masks))
-    log.info("proxy: %d scan points on moving clusters removed", n_moving)
-    return [s[~m] for s, m in zip(scans, masks)], n_moving
+    log.info("moving objects: %d scan points on moving clusters", int(sum(int(m.sum()) for m in masks)))
+    return masks
 
 
 @dataclass(frozen=True)
@@ -393,19 +392,23 @@ class ProxyStats:
 
 @overload
 def build_proxy(sequence: Sequence, T_world_lidar: np.ndarray, T_cam_lidar_init: np.ndarray,
-                config: ProxyConfig = ..., return_stats: Literal[False] = False) -> GaussianProxy: ...
+                config: ProxyConfig = ..., return_stats: Literal[False] = False,
+                moving: list[np.ndarray] | None = None) -> GaussianProxy: ...
 @overload
 def build_proxy(sequence: Sequence, T_world_lidar: np.ndarray, T_cam_lidar_init: np.ndarray,
-                config: ProxyConfig = ..., *, return_stats: Literal[True]) -> tuple[GaussianProxy, ProxyStats]: ...
+                config: ProxyConfig = ..., *, return_stats: Literal[True],
+                moving: list[np.ndarray] | None = None) -> tuple[GaussianProxy, ProxyStats]: ...
 @overload
 def build_proxy(sequence: Sequence, T_world_lidar: np.ndarray, T_cam_lidar_init: np.ndarray,
-                config: ProxyConfig = ..., return_stats: bool = False) -> GaussianProxy | tuple[GaussianProxy, ProxyStats]: ...
+                config: ProxyConfig = ..., return_stats: bool = False,
+                moving: list[np.ndarray] | None = None) -> GaussianProxy | tuple[GaussianProxy, ProxyStats]: ...
 def build_proxy(
     sequence: Sequence,
     T_world_lidar: np.ndarray,
     T_cam_lidar_init: np.ndarray,
     config: ProxyConfig = ProxyConfig(),
     return_stats: bool = False,
+    moving: list[np.ndarray] | None = None,
 ) -> GaussianProxy | tuple[GaussianProxy, ProxyStats]:
     """Build the Gaussian proxy of a sequence.
 
@@ -423,6 +426,8 @@ def build_proxy(
     T_cam_lidar_init : (4, 4) initial extrinsic.
     config : construction settings.
     return_stats : also return :class:`ProxyStats`.
+    moving : per scan, (M_t,) bool points on moving objects, left out of the map (computed by
+        :func:`moving_scan_points` when ``None`` and ``config.remove_moving_clusters``).
     """
     T_world_lidar = np.asarray(T_world_lidar, dtype=float)
     n = len(sequence)
@@ -431,9 +436,12 @@ def build_proxy(
     if sequence.camera.has_distortion:
         raise ConfigError("build_proxy needs undistorted images (a camera without distortion)")
     scans = [sequence.scan(i) for i in range(n)]
-    map_scans, n_moving = scans, 0
-    if config.remove_moving_clusters and n > 1:  # opt-in (issue 16); the default path is unchanged
-        map_scans, n_moving = _without_moving_clusters(sequence, scans, T_world_lidar, config)
+    if moving is None and config.remove_moving_clusters and n > 1:
+        moving = moving_scan_points(sequence, scans, T_world_lidar, config)
+    if moving is not None and [len(m) for m in moving] != [len(scan) for scan in scans]:
+        raise ConfigError("moving: one (M_t,) mask per scan is needed")
+    map_scans = scans if moving is None else [scan[~m] for scan, m in zip(scans, moving)]
+    n_moving = 0 if moving is None else int(sum(int(m.sum()) for m in moving))
     p_world = accumulate_scans(map_scans, T_world_lidar, voxel_size=config.voxel_size,
                                min_range=config.min_range, max_range=config.max_range)
     n_map = len(p_world)

@@ -39,7 +39,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import ConfigError, InputError
-from .base import Sequence
+from .base import VELODYNE_KITTI, Sequence
 from .io import read_key_value_file, read_poses_txt, read_velodyne_bin, require_matrix
 
 log = logging.getLogger(__name__)
@@ -250,6 +250,7 @@ def load_kitti_odometry(
         T_cam_lidar_gt=T_cam_lidar_gt,
         frame_ids=np.arange(n),
         scan_reader=read_velodyne_bin,
+        sweep=VELODYNE_KITTI,
     )
     if frames is not None:
         sequence = sequence.select(frames)

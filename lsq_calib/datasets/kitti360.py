@@ -48,7 +48,7 @@ import numpy as np
 from ..camera import Camera
 from ..errors import ConfigError, InputError
 from ..geometry import is_rigid
-from .base import Sequence
+from .base import VELODYNE_KITTI, Sequence
 from .io import read_key_value_file, read_pose_rows, read_velodyne_bin, require_matrix
 from .kitti import IMAGE_SUFFIXES, anchor_first, image_size, list_files
 from .kitti_raw import read_raw_timestamps
@@ -341,6 +341,7 @@ def load_kitti360(
         T_cam_lidar_gt=T_cam_lidar_gt,
         frame_ids=frame_ids,
         scan_reader=read_velodyne_bin,
+        sweep=VELODYNE_KITTI,
     )
     if frames is not None:
         sequence = sequence.select(frames)

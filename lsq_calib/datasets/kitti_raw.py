@@ -41,7 +41,7 @@ import numpy as np
 from ..camera import Camera
 from ..errors import InputError
 from ..geometry import se3_from_rt, se3_inverse
-from .base import Sequence
+from .base import VELODYNE_KITTI, Sequence
 from .io import read_key_value_file, read_velodyne_bin, require_matrix
 from .kitti import IMAGE_SUFFIXES, anchor_first, camera_index, check_stems, image_size, list_files
 
@@ -236,6 +236,7 @@ def load_kitti_raw(
         T_cam_lidar_gt=T_cam_lidar_gt,
         frame_ids=np.arange(n),
         scan_reader=read_velodyne_bin,
+        sweep=VELODYNE_KITTI,
     )
     if frames is not None:
         sequence = sequence.select(frames)

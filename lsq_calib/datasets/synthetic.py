@@ -803,5 +803,5 @@ def load_synthetic(
 
     root = default_synthetic_dataset(cache_dir, config)
     seq = load_kitti_odometry(root, SEQUENCE, camera="cam2", frames=frames)
-    return replace(seq, name=f"synthetic/{config.hash()}",
-                   pose_source=f"synthetic ground truth ({seq.pose_source})")
+    return replace(seq, name=f"synthetic/{config.hash()}",  # scans cast at one instant: no sweep
+                   pose_source=f"synthetic ground truth ({seq.pose_source})", sweep=None)

@@ -9,6 +9,8 @@ from .edges import (
     lidar_edge_points,
     points_in_view,
     scan_rings,
+    structure_edges,
+    without_texture,
 )
 from .observations import Observations, contour_window_px, select_observations
 
@@ -24,4 +26,6 @@ __all__ = [
     "points_in_view",
     "scan_rings",
     "select_observations",
+    "structure_edges",
+    "without_texture",
 ]

@@ -180,6 +180,39 @@ def canny_edges(gray: np.ndarray, canny_low: float = 40.0, canny_high: float = 1
     return cv2.Canny(g, canny_low, canny_high) > 0
 
 
+#: Texture suppression (:func:`without_texture`): window side (px, full resolution) and the
+#: largest fraction of its pixels that may be edge pixels. One straight edge through the window
+#: covers 1/15 of it (7 %); a quarter means edges about 4 px apart, so any point lies within
+#: 2 px of one and the distance to the nearest edge carries no information about the extrinsic.
+TEXTURE_WINDOW_PX = 15
+TEXTURE_MAX_DENSITY = 0.25
+
+
+def without_texture(edges: np.ndarray, window_px: int = TEXTURE_WINDOW_PX,
+                    max_density: float = TEXTURE_MAX_DENSITY) -> np.ndarray:
+    """``edges`` (H, W) bool with the edge pixels of dense texture removed.
+
+    An edge pixel is dropped when more than ``max_density`` of the ``window_px`` square around
+    it are edge pixels: foliage, a hedge, gravel. There the distance field is near zero
+    everywhere, so a LiDAR depth edge that lands in it scores as a match whatever the
+    extrinsic, and the edge term pulls the depth edges into the texture. On the KITTI-360
+    excerpt (a hedge fills a third of the image) Canny marks 12 % of the pixels, 5.9 % are kept;
+    the coarse edges stage from five 2 deg starts then ends 0.5-1.6 deg from the truth instead
+    of 1.8-7.6 deg. On the KITTI sample (cars, trucks, poles) 6.6 % -> 5.5 %, and the same stage
+    and the edge term alone change by at most 0.05 deg.
+    """
+    import cv2
+
+    edges = np.asarray(edges, dtype=bool)
+    density = cv2.blur(edges.astype(np.float32), (int(window_px), int(window_px)))
+    return edges & (density <= max_density)
+
+
+def structure_edges(gray: np.ndarray) -> np.ndarray:
+    """(H, W) bool image edges the edge term matches: :func:`canny_edges` :func:`without_texture`."""
+    return without_texture(canny_edges(gray))
+
+
 def distance_field(edges: np.ndarray, max_px: float, smooth_sigma: float = 1.0) -> np.ndarray:
     """Distance (px) to the nearest edge pixel, clipped at ``max_px``, Gaussian-smoothed.
 
@@ -207,8 +240,8 @@ def distance_field(edges: np.ndarray, max_px: float, smooth_sigma: float = 1.0) 
 
 
 def edge_distance_field(gray: np.ndarray, max_px: float, smooth_sigma: float = 1.0) -> np.ndarray:
-    """:func:`distance_field` of the :func:`canny_edges` of a grey image (H, W) -> (H, W) float32 px."""
-    return distance_field(canny_edges(gray), max_px, smooth_sigma)
+    """:func:`distance_field` of the :func:`structure_edges` of a grey image (H, W) -> (H, W) float32 px."""
+    return distance_field(structure_edges(gray), max_px, smooth_sigma)
 
 
 def points_in_view(camera: Camera, T_cam_lidar: np.ndarray, points_lidar: np.ndarray,

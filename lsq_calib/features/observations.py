@@ -37,6 +37,38 @@ def contour_window_px(means_world: np.ndarray, neighbours: int) -> tuple[int, fl
     return (CONTOUR_WINDOW_PX if thickness > SHARP_MAP_THICKNESS_M else CONTOUR_WINDOW_SHARP_PX), thickness
 
 
+#: angular size (deg) a moving object's LiDAR point covers when it occludes: about the vertical
+#: step between an HDL-64's rings (0.4 deg), so that an object's points close into a silhouette
+OCCLUDER_SPLAT_DEG = 0.5
+
+
+def ui_of(uv: np.ndarray, camera: Camera) -> np.ndarray:
+    """(K,) column of the pixel nearest to each of (K, 2) projections, clipped into the image."""
+    return np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, camera.width - 1)
+
+
+def vi_of(uv: np.ndarray, camera: Camera) -> np.ndarray:
+    """(K,) row of the pixel nearest to each of (K, 2) projections, clipped into the image."""
+    return np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, camera.height - 1)
+
+
+def occluder_depth(camera: Camera, T_cam_world: np.ndarray, points_world: np.ndarray) -> np.ndarray:
+    """(H, W) float32 depth (m) of the nearest of ``points_world`` (K, 3) over each pixel, each
+    point splatted over :data:`OCCLUDER_SPLAT_DEG`; ``inf`` where none lies."""
+    depth = np.full((camera.height, camera.width), np.inf, dtype=np.float32)
+    p = np.asarray(points_world, dtype=float)[:, :3] @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+    p = p[p[:, 2] > 0.1]
+    if len(p) == 0:
+        return depth
+    uv, _ = camera.project(p)
+    inside = camera.in_image(uv, margin=0.0)
+    ui, vi, z = ui_of(uv[inside], camera), vi_of(uv[inside], camera), p[inside, 2]
+    order = np.argsort(-z)  # nearest written last
+    depth[vi[order], ui[order]] = z[order]
+    side = 2 * int(np.ceil(0.5 * np.radians(OCCLUDER_SPLAT_DEG) * camera.fy)) + 1
+    return cv2.erode(depth, np.ones((side, side), np.uint8))
+
+
 @dataclass(frozen=True)
 class Observations:
     """Which Gaussian is seen in which frame: parallel arrays of length K.
@@ -76,6 +108,7 @@ def select_observations(
     render_config: RenderConfig = RenderConfig(),
     priority: np.ndarray | None = None,
     edge_window_px: int = CONTOUR_WINDOW_PX,
+    occluders_world: Mapping[int, np.ndarray] | None = None,
 ) -> Observations:
     """Gaussians seen unoccluded in at least ``min_views`` frames, drawn with weight ``|grad I|``.
 
@@ -97,6 +130,9 @@ def select_observations(
         projection stays within ``depth_margin`` (no depth discontinuity, no sky): at an occluding
         contour the image mixes foreground and background differently in each frame, which
         biases the extrinsic (0 disables the test).
+    occluders_world : frame -> (K, 3) points (m, world frame) of that frame's moving objects,
+        which are not in the proxy: a view is dropped where they lie in front of the Gaussian
+        (each point covers :data:`OCCLUDER_SPLAT_DEG` of view, about a LiDAR ring step).
     priority : (G,) uniform numbers in (0, 1], one per Gaussian, of the weighted draw (keys
         ``log(priority) / gradient``); pass the same array every round so that the selection
         changes only where visibility or gradients do. Drawn from ``rng`` when ``None``.
@@ -128,9 +164,11 @@ def select_observations(
             far = np.where(depth > 0, depth, np.inf).astype(np.float32)
             d_max = cv2.dilate(np.where(depth > 0, depth, 1e6).astype(np.float32), kernel)
             d_min = cv2.erode(far, kernel)
-            ui = np.clip(np.rint(uv[idx, 0]).astype(np.int64), 0, camera.width - 1)
-            vi = np.clip(np.rint(uv[idx, 1]).astype(np.int64), 0, camera.height - 1)
+            ui, vi = ui_of(uv[idx], camera), vi_of(uv[idx], camera)
             seen &= (d_max[vi, ui] - d_min[vi, ui]) <= depth_margin * p[idx, 2]
+        if occluders_world is not None and len(occluders_world.get(t, ())):
+            in_front = occluder_depth(camera, T, occluders_world[t])[vi_of(uv[idx], camera), ui_of(uv[idx], camera)]
+            seen &= ~(in_front < (1.0 - depth_margin) * p[idx, 2])
         idx = idx[seen]
         visible[k, idx] = True
         pixels[k, idx] = uv[idx]
