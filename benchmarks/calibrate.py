@@ -1,42 +1,66 @@
-"""Benchmark calibrate() on the synthetic default scene and the real KITTI sample (issue 5 targets).
+"""Benchmark calibrate() on five drives: per-run E_r, E_t, status and time, and per dataset the
+median, held against the targets of issue 16 (and of issue 5 before it).
 
-Runs the evaluation harness (:func:`lsq_calib.eval.run_eval`, one loop for both) from 5 seeded
-starts at exactly 2 deg / 0.2 m from the ground truth plus the axis-aligned start, with the
-default :class:`~lsq_calib.config.CalibrationConfig`. The KITTI sample (30 real frames, no
-poses) gets its LiDAR poses from :mod:`lsq_calib.odometry`, cached in ``OUT/odometry/``. Prints
-per run E_r, E_t, the per-axis sigmas, wall time and peak memory, then the medians over the runs
-of each dataset next to the targets of issue 5, then the harness's summary table.
+The datasets (``--dataset``, repeatable; default all five):
 
-Run (minutes per run at full size; the KITTI part takes the longest)::
+- ``synthetic``: the synthetic default street (exact ground truth);
+- ``traffic``: the synthetic crawl in stop-and-go traffic, vehicles alongside and across;
+- ``straight_fast``: the synthetic straight road at 1 m per frame;
+- ``kitti``: the shared KITTI sample (30 real frames, LiDAR odometry poses);
+- ``kitti360``: the shared KITTI-360 excerpt, frames 0-19 (another car, calibration and year;
+  LiDAR odometry poses).
 
-    .venv/bin/python benchmarks/calibrate.py                      # both datasets, 6 starts each
-    .venv/bin/python benchmarks/calibrate.py --quick --dataset synthetic   # 1 start
+Each runs the evaluation harness (:func:`lsq_calib.eval.run_eval`) from ``--starts`` seeded starts
+at exactly 2 deg / 0.2 m from the ground truth (stated to be that uncertain) plus the axis-aligned
+start, with the default :class:`~lsq_calib.config.CalibrationConfig`. The real samples get their
+poses from :mod:`lsq_calib.odometry`, cached in ``OUT/<dataset>/odometry/``.
 
-The sample is found at ``$LSQ_CALIB_KITTI_SAMPLE`` or ``../shared/data/kitti_raw_2011_09_26_0060``.
-The result folder (``--out``, default ``out/benchmark_calibrate``) is overwritten; its tables
-(``results.csv``, ``summary.md``, ``summary.csv``) are those of ``python -m lsq_calib.eval``.
+Run (minutes per run; the whole benchmark takes a few hours on 2 cores)::
+
+    .venv/bin/python benchmarks/calibrate.py                                  # all five, 5 + 1 starts
+    .venv/bin/python benchmarks/calibrate.py --dataset kitti360 --starts 2    # one dataset, 2 + 1
+
+The samples are found at ``$LSQ_CALIB_KITTI_SAMPLE`` / ``$LSQ_CALIB_KITTI360_SAMPLE`` or beside
+the project in ``../shared/data``. The result folder (``--out``, default
+``out/benchmark_calibrate``) is overwritten; each dataset's tables (``results.csv``,
+``summary.md``, ``summary.csv``) are those of ``python -m lsq_calib.eval``.
 """
 from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from lsq_calib.app import command_logging
 from lsq_calib.config_file import merge_config_file
 from lsq_calib.errors import LsqCalibError
-from lsq_calib.eval import EvalConfig, RunRecord, fmt, run_eval, summarise
+from lsq_calib.eval import EvalConfig, RunRecord, fmt, run_eval
 
-DEFAULT_SAMPLE = os.environ.get(
-    "LSQ_CALIB_KITTI_SAMPLE", str(Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti_raw_2011_09_26_0060")
-)
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+DEFAULT_KITTI = os.environ.get("LSQ_CALIB_KITTI_SAMPLE", str(SHARED / "kitti_raw_2011_09_26_0060"))
+DEFAULT_KITTI360 = os.environ.get("LSQ_CALIB_KITTI360_SAMPLE", str(SHARED / "kitti360_excerpt"))
 
-#: Issue 5: every synthetic run within 0.1 deg / 0.02 m (the regression test from 10 starts);
-#: on the real sample at most 5 minutes per run and medians of at most 0.2 deg / 0.05 m
-#: (the paper: 0.188 deg / 0.044 m on KITTI, with a GPU, in about 15 minutes).
-SYNTHETIC_MAX_E_R_DEG, SYNTHETIC_MAX_E_T_M = 0.1, 0.02
-KITTI_MAX_TIME_S, KITTI_MEDIAN_E_R_DEG, KITTI_MEDIAN_E_T_M = 300.0, 0.2, 0.05
+#: name -> (harness dataset spec, frames); the KITTI paths are filled in from the options
+DATASETS = {
+    "synthetic": ("synthetic:default", None),
+    "traffic": ("synthetic:traffic", None),
+    "straight_fast": ("synthetic:straight_fast", None),
+    "kitti": ("kitti:{kitti}/sequences/00", None),
+    "kitti360": ("kitti360:{kitti360}", "0:20"),
+}
+
+#: Issue 16: median E_r / E_t of a dataset whose runs are all `calibrated` (KITTI-360: its own);
+#: the drives that must come out `calibrated`; no run beyond 0.5 deg / 0.1 m unless flagged; the
+#: KITTI sample at least as accurate as before this issue (median 0.149 deg / 0.031 m).
+MEDIAN_E_R_DEG, MEDIAN_E_T_M = 0.15, 0.03
+KITTI360_MEDIAN_E_R_DEG, KITTI360_MEDIAN_E_T_M = 0.2, 0.06
+MUST_CALIBRATE = ("traffic", "straight_fast", "kitti360", "synthetic", "kitti")
+WRONG_E_R_DEG, WRONG_E_T_M = 0.5, 0.1
+KITTI_BEFORE_E_R_DEG, KITTI_BEFORE_E_T_M = 0.149, 0.031
+FLAGGED = ("failed", "poorly_constrained")
 
 
 def verdict(ok: bool) -> str:
@@ -59,41 +83,51 @@ def print_runs(records: list[RunRecord]) -> None:
     print("(RSS: peak resident memory of the whole process so far, getrusage)")
 
 
-def print_medians_and_targets(records: list[RunRecord], config: EvalConfig) -> None:
-    """Medians over the runs of each dataset and the issue 5 targets they are held against."""
-    for dataset in dict.fromkeys(r.dataset for r in records):
-        runs = [r for r in records if r.dataset == dataset]
-        ok = [r for r in runs if r.ok]
-        row = summarise(runs, "benchmark", dataset, "all", "full", config.calibration)
-        print(f"\n{dataset}: {row.n_ok} of {row.n_runs} runs returned a result; "
-              f"median E_r {fmt(row.E_r_median_deg)} deg, "
-              f"median E_t {fmt(row.E_t_median_m)} m, median time {fmt(row.time_median_s, 1)} s, "
-              f"max time {fmt(max((r.wall_time_s for r in ok), default=float('nan')), 1)} s, "
-              f"peak RSS {fmt(max(r.peak_rss_mib for r in runs) / 1024, 2)} GiB; poses: {runs[0].pose_source}")
-        if dataset.startswith("synthetic"):
-            every = bool(ok) and len(ok) == len(runs) and all(
-                r.E_r_deg <= SYNTHETIC_MAX_E_R_DEG and r.E_t_m <= SYNTHETIC_MAX_E_T_M for r in ok)
-            worst_r = max((r.E_r_deg for r in ok), default=float("nan"))
-            worst_t = max((r.E_t_m for r in ok), default=float("nan"))
-            print(f"  target (issue 5): every run within {SYNTHETIC_MAX_E_R_DEG} deg and {SYNTHETIC_MAX_E_T_M} m: "
-                  f"{verdict(every)} (worst {fmt(worst_r)} deg, {fmt(worst_t)} m)")
-        else:
-            slowest = max((r.wall_time_s for r in runs), default=float("nan"))
-            print(f"  target (issue 5): at most {KITTI_MAX_TIME_S:.0f} s per run: "
-                  f"{verdict(slowest <= KITTI_MAX_TIME_S)} "
-                  f"(slowest {slowest:.1f} s, on this 2-core machine; load average now {os.getloadavg()[0]:.1f})")
-            print(f"  target (issue 5): median E_r <= {KITTI_MEDIAN_E_R_DEG} deg: "
-                  f"{verdict(bool(ok) and row.E_r_median_deg <= KITTI_MEDIAN_E_R_DEG)}; median E_t <= "
-                  f"{KITTI_MEDIAN_E_T_M} m: {verdict(bool(ok) and row.E_t_median_m <= KITTI_MEDIAN_E_T_M)} "
-                  "(paper: 0.188 deg / 0.044 m on KITTI, GPU, about 15 min)")
+def _median(values: list[float]) -> float:
+    return statistics.median(values) if values else float("nan")
+
+
+def print_medians_and_targets(name: str, records: list[RunRecord]) -> list[bool]:
+    """Medians over the runs of one dataset and the issue 16 targets; returns the targets' outcomes."""
+    ok = [r for r in records if r.ok]
+    e_r, e_t = _median([r.E_r_deg for r in ok]), _median([r.E_t_m for r in ok])
+    statuses = [r.verdict if r.ok else "error" for r in records]
+    counts = ", ".join(f"{statuses.count(s)} {s}" for s in dict.fromkeys(statuses))
+    print(f"\n{name}: {len(records)} runs ({counts}); median E_r {fmt(e_r)} deg, median E_t {fmt(e_t)} m, "
+          f"median time {fmt(_median([r.wall_time_s for r in ok]), 1)} s, "
+          f"peak RSS {fmt(max((r.peak_rss_mib for r in records), default=0.0) / 1024, 2)} GiB")
+    outcomes = []
+    all_calibrated = bool(records) and all(s == "calibrated" for s in statuses)
+    if name in MUST_CALIBRATE:
+        outcomes.append(all_calibrated)
+        print(f"  target: every run calibrated: {verdict(all_calibrated)}")
+    max_r, max_t = ((KITTI360_MEDIAN_E_R_DEG, KITTI360_MEDIAN_E_T_M) if name == "kitti360"
+                    else (MEDIAN_E_R_DEG, MEDIAN_E_T_M))
+    if all_calibrated:
+        met = e_r <= max_r and e_t <= max_t
+        outcomes.append(met)
+        print(f"  target: median E_r <= {max_r} deg and E_t <= {max_t} m: {verdict(met)}")
+    if name == "kitti":
+        met = e_r <= KITTI_BEFORE_E_R_DEG and e_t <= KITTI_BEFORE_E_T_M
+        outcomes.append(met)
+        print(f"  target: at least as accurate as before ({KITTI_BEFORE_E_R_DEG} deg / {KITTI_BEFORE_E_T_M} m): "
+              f"{verdict(met)}")
+    wrong = [r for r in ok if (r.E_r_deg > WRONG_E_R_DEG or r.E_t_m > WRONG_E_T_M) and r.verdict not in FLAGGED]
+    outcomes.append(not wrong)
+    print(f"  target: no run beyond {WRONG_E_R_DEG} deg / {WRONG_E_T_M} m unless failed or poorly constrained: "
+          f"{verdict(not wrong)}" + "".join(f"; {r.start}: {r.E_r_deg:.3f} deg / {r.E_t_m:.3f} m {r.verdict}"
+                                            for r in wrong))
+    return outcomes
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--dataset", choices=["synthetic", "kitti", "both"], default="both",
-                    help="synthetic default scene, the real KITTI sample, or both")
-    ap.add_argument("--quick", action="store_true", help="one seeded start per dataset (no axis-aligned start)")
-    ap.add_argument("--kitti", default=DEFAULT_SAMPLE, help="the KITTI sample folder (holds sequences/00)")
+    ap.add_argument("--dataset", action="append", choices=list(DATASETS), default=None,
+                    help="dataset to run, repeatable (default: all five)")
+    ap.add_argument("--starts", type=int, default=5, help="seeded 2 deg / 0.2 m starts per dataset (default 5)")
+    ap.add_argument("--no-axis-aligned", action="store_true", help="leave out the axis-aligned start")
+    ap.add_argument("--kitti", default=DEFAULT_KITTI, help="the KITTI sample folder (holds sequences/00)")
+    ap.add_argument("--kitti360", default=DEFAULT_KITTI360, help="the KITTI-360 excerpt folder")
     ap.add_argument("--config", type=Path, default=None,
                     help="--config file of the harness (calibration, odometry, synthetic sections)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the random starts")
@@ -105,35 +139,30 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run_benchmark(args: argparse.Namespace) -> int:
-    """The benchmark of parsed arguments; returns the exit code."""
-    datasets = []
-    if args.dataset in ("synthetic", "both"):
-        datasets.append("synthetic:default")
-    if args.dataset in ("kitti", "both"):
-        datasets.append(f"kitti:{Path(args.kitti) / 'sequences' / '00'}")
-    config = EvalConfig(datasets=tuple(datasets), n_starts=1 if args.quick else 5, perturbations=((2.0, 0.2),),
-                        axis_aligned=not args.quick, seed=args.seed, ablations=("full",), out=args.out, force=True)
-    try:
-        if args.config is not None:
-            config = merge_config_file(config, args.config)
-    except LsqCalibError as exc:
-        print(f"benchmark: error: {exc}", file=sys.stderr)
-        return exc.exit_code
-    print(f"load average at start (2-core machine shared with other jobs): {os.getloadavg()}")
-    print(f"datasets: {', '.join(datasets)}; {config.n_starts} start(s) at 2 deg / 0.2 m"
-          + (" + axis-aligned" if config.axis_aligned else "") + f"; results in {args.out}")
-    try:
-        records = run_eval(config, progress=lambda text: print(text, flush=True))
-    except LsqCalibError as exc:
-        print(f"benchmark: error: {exc}", file=sys.stderr)
-        return exc.exit_code
+    """The benchmark of parsed arguments; returns the exit code (0 when every run returned a result)."""
+    names = args.dataset or list(DATASETS)
+    print(f"load average at start (2-core machine): {os.getloadavg()}")
+    print(f"datasets: {', '.join(names)}; {args.starts} start(s) at 2 deg / 0.2 m"
+          + ("" if args.no_axis_aligned else " + axis-aligned") + f"; results in {args.out}")
+    records: dict[str, list[RunRecord]] = {}
+    for name in names:
+        spec, frames = DATASETS[name]
+        spec = spec.format(kitti=args.kitti, kitti360=args.kitti360)
+        config = EvalConfig(datasets=(spec,), frames=frames, n_starts=args.starts, perturbations=((2.0, 0.2),),
+                            axis_aligned=not args.no_axis_aligned, seed=args.seed, ablations=("full",),
+                            out=args.out / name, force=True)
+        try:
+            if args.config is not None:
+                config = replace(merge_config_file(config, args.config), out=args.out / name, force=True)
+            records[name] = run_eval(config, progress=lambda text: print(text, flush=True))
+        except LsqCalibError as exc:
+            print(f"benchmark: {name}: error: {exc}", file=sys.stderr)
+            records[name] = []
     print()
-    print_runs(records)
-    print_medians_and_targets(records, config)
-    print()
-    print((args.out / "summary.md").read_text(), end="")
-    print(f"load average at end: {os.getloadavg()}")
-    return 0 if any(r.ok for r in records) else 1
+    print_runs([r for runs in records.values() for r in runs])
+    outcomes = [met for name, runs in records.items() for met in print_medians_and_targets(name, runs)]
+    print(f"\ntargets met: {sum(outcomes)} of {len(outcomes)}; load average at end: {os.getloadavg()}")
+    return 0 if all(runs and all(r.ok for r in runs) for runs in records.values()) else 1
 
 
 if __name__ == "__main__":

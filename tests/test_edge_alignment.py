@@ -247,3 +247,19 @@ def test_sample_groups_are_world_cells(block):
     assert 1 < len(np.unique(g[:n])) < n  # 2 m cells: several points per cell, several cells
     h = far.sample_groups(32)
     assert not set(h[:n]) & set(h[n:])
+
+
+def test_dense_texture_edges_are_removed_and_structure_edges_kept() -> None:
+    """A hedge-like patch of random blobs loses its edges; a lone straight contour keeps them."""
+    from lsq_calib.features import canny_edges, without_texture
+
+    rng = np.random.default_rng(0)
+    img = np.full((120, 240), 0.5, dtype=np.float32)
+    img[:, 120:] = 0.2  # one vertical contour at u = 120
+    blobs = (rng.uniform(size=(30, 30)) > 0.5).astype(np.float32)
+    img[20:100, 10:90] = np.kron(blobs, np.ones((3, 3), np.float32))[:80, :80] * 0.8 + 0.1
+    edges = canny_edges(img)
+    kept = without_texture(edges)
+    texture, contour = np.s_[25:95, 15:85], np.s_[10:110, 115:125]
+    assert edges[texture].mean() > 0.25 and kept[texture].mean() < 0.2 * edges[texture].mean()
+    assert kept[contour].sum() == edges[contour].sum() >= 100  # both sides of the step, all rows

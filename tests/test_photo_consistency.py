@@ -139,6 +139,29 @@ def test_selection_drops_occluded_and_contour_views():
     assert len(none) == 0
 
 
+def test_moving_objects_occlude_the_views_behind_them():
+    """Points of a moving object (not in the proxy) in front of the left half of the plane drop
+    the views they cover; the same points behind the plane drop none."""
+    proxy = plane_scene(8.0, T_cam_world(0), spacing=0.3)
+    images = {0: IMAGES[0]}
+    T = T_cam_world(0)
+    plain = select_observations(proxy, CAM, {0: T}, images, 10_000, np.random.default_rng(0), min_views=1,
+                                min_gradient=0.0, render_config=SMOOTH, edge_window_px=0)
+    # a dense patch of points at 4 m covering the left half of the view, in the world frame
+    u, v = np.meshgrid(np.arange(0.0, CAM.cx, 2.0), np.arange(0.0, CAM.height, 2.0))
+    rays = np.c_[(u.ravel() - CAM.cx) / CAM.fx, (v.ravel() - CAM.cy) / CAM.fy, np.ones(u.size)]
+    T_world_cam = se3_inverse(T)
+    for depth, drops in ((4.0, True), (12.0, False)):
+        occluders = transform_points(T_world_cam, depth * rays)
+        obs = select_observations(proxy, CAM, {0: T}, images, 10_000, np.random.default_rng(0), min_views=1,
+                                  min_gradient=0.0, render_config=SMOOTH, edge_window_px=0,
+                                  occluders_world={0: occluders})
+        if drops:
+            assert 0 < len(obs) < len(plain) and np.all(obs.pixel[:, 0] > CAM.cx - 2.0)
+        else:
+            assert len(obs) == len(plain)
+
+
 def test_cost_is_lowest_at_the_true_extrinsic():
     # a textured world plane (z = 5 m of camera 0) imaged by the three cameras, Gaussians on it
     proxy = plane_scene(5.0, T_cam_world(0), spacing=0.25)
