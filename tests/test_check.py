@@ -79,6 +79,13 @@ def test_verdict_rule(xi, cov_scale, status, verdict, words) -> None:
         assert any("a reason" in r for r in reasons)
 
 
+def test_a_failed_fit_also_names_the_unobserved_directions() -> None:
+    change = change_between(T_REF, T_REF, COV)
+    verdict, reasons = judge_change(change, COV, "failed", ("walked off",), CheckConfig(), ("rho_x unobserved",))
+    assert verdict == CANNOT_TELL and reasons == ("the short fit failed: walked off",
+                                                  "the drive leaves a direction poorly constrained: rho_x unobserved")
+
+
 def test_no_covariance_cannot_tell() -> None:
     change = change_between(moved(np.r_[0.05, 0, 0, 0, 0.01, 0]), T_REF, np.full((6, 6), np.nan))
     verdict, reasons = judge_change(change, np.full((6, 6), np.nan), "calibrated", (), CheckConfig())
@@ -186,3 +193,4 @@ def test_degenerate_straight_drive_cannot_tell() -> None:
     seq = load_synthetic(PRESETS["degenerate_straight"])
     result = check(seq, seq.T_cam_lidar_gt)
     assert result.verdict == CANNOT_TELL and result.reasons
+    assert any("poorly constrained" in r for r in result.reasons), result.reasons  # the road leaves it unobserved

@@ -39,6 +39,8 @@ log = logging.getLogger(__name__)
 
 #: ``job.json`` and the batch's own marker file
 JOB_FILE, BATCH_FILE = "job.json", "batch.json"
+#: the batch folder of :func:`calibrate_many` when none is given
+DEFAULT_OUT = Path("outputs") / "batch"
 #: ``status`` of a job that raised (the others are the verdict's: calibrated, poorly_constrained, failed)
 ERROR = "error"
 
@@ -219,7 +221,7 @@ def local_client(workers: int, memory_per_worker: str | None) -> Iterator[Any]:
 ProgressCallback = Callable[[int, int, JobRecord], None]
 
 
-def calibrate_many(jobs: list[Job], client: Any = None, *, out: str | Path, workers: int = 1,
+def calibrate_many(jobs: list[Job], client: Any = None, *, out: str | Path | None = None, workers: int = 1,
                    memory_per_worker: str | None = None, force: bool = False,
                    progress: ProgressCallback | None = None) -> list[JobRecord]:
     """Run the jobs on Dask, each into ``OUT/jobs/<name>/``, and write the fleet table.
@@ -230,8 +232,9 @@ def calibrate_many(jobs: list[Job], client: Any = None, *, out: str | Path, work
     client : a ``distributed.Client`` (e.g. of a multi-machine cluster); ``None``: a
         ``LocalCluster`` of ``workers`` processes with ``memory_per_worker`` each, started for
         this call and shut down after it.
-    out : the batch folder: ``jobs/``, ``batch.json``, ``fleet.csv``, ``fleet.md`` and, with
-        vehicle and date columns, ``fleet_extrinsics.png``.
+    out : the batch folder (default :data:`DEFAULT_OUT`; the same folder again resumes):
+        ``jobs/``, ``batch.json``, ``fleet.csv``, ``fleet.md`` and, with vehicle and date
+        columns, ``fleet_extrinsics.png``.
     force : write into folders that are not this batch's (see :func:`plan_batch`).
     progress : called ``(jobs done, jobs, record)`` after each job, skipped ones first.
 
@@ -245,7 +248,7 @@ def calibrate_many(jobs: list[Job], client: Any = None, *, out: str | Path, work
     """
     from .table import write_fleet_outputs
 
-    plan = plan_batch(jobs, Path(out), force)
+    plan = plan_batch(jobs, Path(DEFAULT_OUT if out is None else out), force)
     out = plan.out
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / BATCH_FILE, {"jobs": [{"name": j.name, "row": j.row, "where": j.where, "dataset": j.dataset,

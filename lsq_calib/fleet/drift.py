@@ -35,6 +35,7 @@ from ..calibrate import CalibrationResult, ProgressCallback, calibrate
 from ..config import CalibrationConfig
 from ..datasets.base import Sequence
 from ..errors import ConfigError, DegenerateError, DivergedError
+from ..findings import flagging
 from ..verdict import StartUncertainty
 from .change import Change, change_between
 
@@ -182,13 +183,21 @@ class CheckResult:
         return "\n".join(f"{k.ljust(width)}  {v}" for k, v in rows)
 
 
+#: how the reasons of ``cannot tell`` introduce the fit's own reasons, per fit status
+_FIT_STATUS_TEXT = {"failed": "the short fit failed", "poorly_constrained": "the drive leaves a direction poorly constrained"}
+
+
 def judge_change(change: Change, covariance: np.ndarray, fit_status: str, fit_reasons: tuple[str, ...],
-                 config: CheckConfig) -> tuple[str, tuple[str, ...]]:
-    """The verdict and its reasons from the fit's status and the change (see the module docstring)."""
+                 config: CheckConfig, fit_flags: tuple[str, ...] = ()) -> tuple[str, tuple[str, ...]]:
+    """The verdict and its reasons from the fit's status and the change (see the module docstring).
+
+    ``fit_reasons`` are the fit's verdict reasons; ``fit_flags`` the messages of its flagging
+    findings (poorly constrained directions), named too when the fit failed for another reason.
+    """
     if fit_status != "calibrated":
-        what = {"failed": "the short fit failed", "poorly_constrained": "the drive leaves a direction poorly constrained"}
-        return CANNOT_TELL, tuple(f"{what.get(fit_status, fit_status)}: {r}" for r in fit_reasons) or (
-            f"the short fit is {fit_status}",)
+        reasons = [f"{_FIT_STATUS_TEXT.get(fit_status, fit_status)}: {r}" for r in fit_reasons]
+        reasons += [f"{_FIT_STATUS_TEXT['poorly_constrained']}: {m}" for m in fit_flags if m not in fit_reasons]
+        return CANNOT_TELL, tuple(reasons) or (f"the short fit is {fit_status}",)
     if not np.all(np.isfinite(covariance)) or not math.isfinite(change.sigmas):
         return CANNOT_TELL, ("the short fit has no usable covariance: the change cannot be tested",)
     threshold = config.threshold_sigmas
@@ -247,7 +256,8 @@ def check(sequence: Sequence, T_cam_lidar: np.ndarray, config: CheckConfig = Che
                            error=error)
     wall = time.perf_counter() - t0
     change = change_between(result.T_cam_lidar, T_service, result.covariance)
-    verdict, reasons = judge_change(change, result.covariance, result.status, result.verdict.reasons, config)
+    flags = tuple(f.message for f in flagging(result.findings))
+    verdict, reasons = judge_change(change, result.covariance, result.status, result.verdict.reasons, config, flags)
     log.info("check: %s (%.2f sigma; %s)", verdict, change.sigmas, "; ".join(reasons))
     return CheckResult(verdict, reasons, T_service, result.T_cam_lidar, change, np.asarray(result.covariance, float),
                        config.threshold_sigmas, ids, wall, config, calibration=result)
