@@ -244,3 +244,27 @@ def test_yaml_manifest_with_defaults_and_relative_paths(tmp_path: Path) -> None:
 def test_workers_option_is_checked(manifest: Path, tmp_path: Path) -> None:
     assert main(["batch", str(manifest), "--out", str(tmp_path / "o"), "--workers", "0"]) == 3
     assert not (tmp_path / "o").exists()
+
+
+def test_command_line_on_an_existing_scheduler(manifest: Path, tmp_path: Path) -> None:
+    """``--scheduler ADDRESS``: the jobs go to that cluster, which the batch leaves running."""
+    from distributed import Client, LocalCluster
+
+    one = write_csv(manifest.parent / "one.csv", [{"name": "bad", "dataset": "folder:not_a_dataset"}])
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        code = main(["batch", str(one), "--scheduler", cluster.scheduler_address, "--out", str(tmp_path / "out")])
+        with Client(cluster) as client:
+            assert len(client.scheduler_info()["workers"]) == 1  # still up: not the batch's to stop
+    assert code == 6
+    rows = read_csv(tmp_path / "out" / "fleet.csv")
+    assert [(r["name"], r["status"]) for r in rows] == [("bad", "error")]
+    assert not (tmp_path / "out" / "fleet_extrinsics.png").exists()  # no vehicles and dates, no plot
+
+
+def test_help(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["batch", "--help"]) == 0
+    assert "--scheduler" in capsys.readouterr().out
+    assert main(["check", "--help"]) == 0
+    text = capsys.readouterr().out
+    assert all(option in text for option in ("--extrinsic", "--dataset", "--path", "--frames", "--config"))
+    assert "--init-uncertainty" not in text and "--starts" not in text and "--ablation" not in text
