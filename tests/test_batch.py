@@ -221,6 +221,12 @@ def test_bad_rows_give_one_line_naming_the_row(tmp_path: Path, row, error, messa
     assert not (tmp_path / "out").exists()
 
 
+def test_a_csv_row_longer_than_its_header(tmp_path: Path) -> None:
+    (tmp_path / "fleet.csv").write_text("dataset,seed\nsynthetic:default,1\nsynthetic:default,2,extra\n")
+    with pytest.raises(InputError, match="row 2 has more cells than the header has columns"):
+        read_manifest(tmp_path / "fleet.csv")
+
+
 def test_yaml_manifest_with_defaults_and_relative_paths(tmp_path: Path) -> None:
     (tmp_path / "cfg").mkdir()
     (tmp_path / "cfg" / "tiny.yaml").write_text(TINY_CONFIG.read_text())

@@ -120,14 +120,13 @@ def _read_rows(path: Path) -> list[dict[str, Any]]:
     """The rows as mappings (defaults applied), empty values dropped."""
     suffix = path.suffix.lower()
     if suffix == ".csv":
+        rows = []
         with path.open(newline="") as f:
-            reader = csv.DictReader(f)
-            rows = [{k.strip(): v.strip() for k, v in row.items() if k is not None and v is not None and v.strip()}
-                    for row in reader]
-            extra = [k + 2 for k, row in enumerate(rows) if None in row]
-            if extra:
-                raise InputError(path, f"row {extra[0] - 1} has more cells than the header has columns")
-            return rows
+            for k, row in enumerate(csv.DictReader(f)):
+                if None in row:  # csv puts the cells beyond the header under None
+                    raise InputError(path, f"row {k + 1} has more cells than the header has columns")
+                rows.append({c.strip(): v.strip() for c, v in row.items() if v is not None and v.strip()})
+        return rows
     if suffix not in (".yaml", ".yml"):
         raise InputError(path, f"unsupported manifest format '{suffix}' (use .yaml, .yml or .csv)")
     import yaml
