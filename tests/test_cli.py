@@ -67,18 +67,21 @@ def test_help_explains_options_with_units(capsys: pytest.CaptureFixture) -> None
 
 def test_run_writes_every_result_file(tiny_run) -> None:
     code, out, stdout, stderr = tiny_run
-    # 3 frames, one round per level: whether the covariance flags a direction depends on the solver;
-    # the exit code must say which (0, or 4 with a one-line message after the files are written)
+    # 3 frames, one round per level: the data barely fix the extrinsic, and whether the verdict
+    # flags or fails the run depends on the solver; the exit code must say which (0, or 4 / 6
+    # with a one-line message after the files are written)
     run = json.loads((out / "run.json").read_text())
+    result = json.loads((out / "result.json").read_text())
     flagged = run["poorly_constrained"]
     kinds = {f["kind"] for f in run["findings"]}
     assert bool(flagged) == bool(kinds & {k.value for k in FLAGGING_KINDS})
     assert run["warnings"] == [f["message"] for f in run["findings"]] and "contour_window_px" in run["decisions"]
     messages = [line for line in stderr.splitlines() if line.startswith("lsq-calib: error")]
-    if flagged:
-        assert code == 4 and len(messages) == 1 and flagged in messages[0], stderr
+    assert code == {"calibrated": 0, "poorly_constrained": 4, "failed": 6}[result["status"]]
+    if code:
+        assert len(messages) == 1 and result["verdict"]["reasons"][0][:40] in messages[0], stderr
     else:
-        assert code == 0 and not messages, stderr
+        assert not messages, stderr
     names = {p.name for p in out.iterdir()}
     assert FILES <= names, FILES - names
     for tag in ("overlay_init_", "overlay_final_", "edges_"):
