@@ -220,7 +220,8 @@ class FrameData:
     T_world_lidar : (N, 4, 4) LiDAR poses.
     frames : (F,) indices of the frames that contribute residuals.
     grays : frame -> (H, W) float32 grey image in [0, 1].
-    scans : frame -> (M, 3+) scan in the LiDAR frame.
+    scans : frame -> (M, 3+) scan in the LiDAR frame, less its points on moving objects (the
+        sparse depth targets).
     map_world : (G, 3) the accumulated static map (the proxy's centres), m.
     edges : frame -> (edge points (P, 3+) LiDAR frame, (H, W) bool image edges), for the edge
         term and for the verdict's edge distance.
@@ -542,7 +543,10 @@ def load_frame_data(sequence: Sequence, T_world_lidar: np.ndarray, proxy: Gaussi
     scans = {int(i): sequence.scan(int(i)) for i in frames}
     # the scans' depth edges and the images' edges of structures (texture removed), at full resolution
     edges = {t: (lidar_edge_points(scans[t]), structure_edges(grays[t])) for t in scans}
-    on_moving = {t: scans[t][moving[t], :3] for t in scans} if moving is not None else {}
+    on_moving: dict[int, np.ndarray] = {}
+    if moving is not None:  # the depth targets are the static scene's: the proxy holds no moving object
+        on_moving = {t: scans[t][moving[t], :3] for t in scans}
+        scans = {t: scans[t][~moving[t]] for t in scans}
     return FrameData(sequence.camera, T_world_lidar, frames, grays, scans, proxy.means, edges,
                      config.image.edges_on, excitation, on_moving)
 
@@ -621,7 +625,8 @@ def calibrate(
     data, edge_finding, decisions = decide_edge_term(load_frame_data(sequence, T_world_lidar, proxy, config, moving),
                                                      T_init, config)
     schedule = build_schedule(config, edge_term=data.edge_term)
-    decisions.update(deskewed=deskew, contour_window_px=window, map_thickness_m=thickness,
+    decisions.update(deskewed=deskew, moving_points=None if moving is None else int(sum(int(m.sum()) for m in moving)),
+                     contour_window_px=window, map_thickness_m=thickness,
                      pyramid_scales=[level.scale for level in schedule], frames=[int(f) for f in data.frames],
                      excitation=data.excitation.as_dict())
     timings["data"] = time.perf_counter() - t

@@ -67,8 +67,9 @@ def test_sweep_motion_is_the_central_difference_of_the_poses() -> None:
 def test_kitti_adaptors_declare_the_sweep_and_synthetic_scans_do_not(tiny_scene) -> None:
     seq, _ = tiny_scene
     assert seq.sweep is None  # cast at one instant
-    from lsq_calib import calibrate as C
     from conftest import tiny_calibration_config
+
+    from lsq_calib import calibrate as C
 
     res = C.calibrate(seq, tiny_calibration_config(), seq.T_cam_lidar_gt)
     assert res.decisions["deskewed"] is False
