@@ -247,7 +247,8 @@ def test_poorly_constrained_direction_writes_files_then_exits_4(tmp_path: Path, 
         report = eigen_report(cov)
         flagged = tuple(Finding(FindingKind.POORLY_CONSTRAINED, text, {"directions": list(report.poorly_constrained)})
                         for text in report.warnings)
-        kept = tuple(f for f in result.findings if f.kind not in FLAGGING_KINDS)  # those of the replaced covariance go
+        # those of the replaced covariance go, and so do failing ones (the tiny scene's 3 frames may fail it)
+        kept = tuple(f for f in result.findings if f.kind not in FLAGGING_KINDS | FAILING_KINDS)
         return replace(result, covariance=cov, eigen=report, findings=kept + flagged, verdict=judge(kept + flagged, {}),
                        std_translation_m=report.std[:3], std_rotation_deg=report.std[3:])
 
