@@ -335,13 +335,11 @@ def level_terms(level: LevelData, proxy: GaussianProxy, config: CalibrationConfi
                                     level.T_world_lidar[t]))
     if frames:
         edge_block = EdgeAlignmentResidual(level.data.camera, frames, max_px, group_cell_m=config.covariance.cell_m)
-        # the loss threshold in sigmas of the edge noise (f_scale * SIGMA_EDGE_PX px), not of the
-        # weighted residual: with weight_edge = 100 it sat at 0.4 px, every edge point was in the
-        # loss's linear part, the term added almost no curvature to the covariance and its scores
-        # (a sandwich of 0.2-0.7 m on the synthetic traffic crawl, against errors of 2 cm)
-        lam = np.sqrt(img.weight_edge)
-        terms[EDGE_ALIGNMENT] = Term(edge_block, weight=lam / (SIGMA_EDGE_PX * widen), loss=robust.loss,
-                                     f_scale=robust.f_scale * lam, name=EDGE_ALIGNMENT)
+        # the loss threshold applies to the weighted residual: at weight_edge = 100 it lies at
+        # 0.4 px, so the term acts as an L1 fit of the edge distance (docs/results.md: a threshold
+        # at 4 px made the edge term dominate and moved the synthetic answer 1.2 -> 2.9 cm)
+        terms[EDGE_ALIGNMENT] = Term(edge_block, weight=np.sqrt(img.weight_edge) / (SIGMA_EDGE_PX * widen),
+                                     loss=robust.loss, f_scale=robust.f_scale, name=EDGE_ALIGNMENT)
     if config.experimental.rendered_photometric:
         photo_block = PhotometricResidual(proxy, level.camera, level.T_world_lidar, level.photometric_samples(rng),
                                           RenderConfig())
