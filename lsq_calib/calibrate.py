@@ -539,8 +539,9 @@ def load_frame_data(sequence: Sequence, T_world_lidar: np.ndarray, proxy: Gaussi
              excitation.selection, excitation.path_length_m, excitation.rotation_range_deg)
     grays = {int(i): _gray(sequence.image(int(i))) for i in frames}
     scans = {int(i): sequence.scan(int(i)) for i in frames}
-    # the scans' depth edges and the images' edges of structures (texture removed), at full resolution
-    edges = {t: (lidar_edge_points(scans[t]), structure_edges(grays[t])) for t in scans}
+    # the scans' depth edges and the images' edges (dense texture removed if asked), at full resolution
+    edges = {t: (lidar_edge_points(scans[t]), structure_edges(grays[t], config.image.texture_max_density))
+             for t in scans}
     on_moving: dict[int, np.ndarray] = {}
     if moving is not None:  # the depth targets are the static scene's: the proxy holds no moving object
         on_moving = {t: scans[t][moving[t], :3] for t in scans}

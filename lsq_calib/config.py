@@ -129,6 +129,11 @@ class ImageConfig:
     edge_min_cells : the edge term is used only when the LiDAR depth edges in view lie in at
         least this many world cells (of ``covariance.cell_m``); otherwise it is switched off and
         the result records that decision.
+    texture_max_density : drop the image edges where more than this fraction of a 15 px window
+        are edges (dense texture: a hedge, foliage; :func:`lsq_calib.features.without_texture`);
+        0 keeps every Canny edge. Off by default: 0.25 takes the KITTI-360 excerpt's coarse stage
+        from 1.8-7.6 deg to 0.5-1.6 deg off, but cost the KITTI sample 0.02-0.11 deg (three
+        starts, docs/results.md).
     """
 
     sigma_intensity: float = 0.03
@@ -137,6 +142,7 @@ class ImageConfig:
     edges: bool = True
     weight_edge: float = 100.0
     edge_min_cells: int = 10
+    texture_max_density: float = 0.0
 
     def __post_init__(self) -> None:
         _check("image", "sigma_intensity", _positive(self.sigma_intensity), "a number > 0", self.sigma_intensity)
@@ -146,6 +152,8 @@ class ImageConfig:
         _check("image", "weight_edge", _finite(self.weight_edge) and self.weight_edge >= 0, "a number >= 0",
                self.weight_edge)
         _check("image", "edge_min_cells", _count(self.edge_min_cells, 0), "an integer >= 0", self.edge_min_cells)
+        _check("image", "texture_max_density", _finite(self.texture_max_density) and 0 <= self.texture_max_density <= 1,
+               "a number in [0, 1]", self.texture_max_density)
 
     @property
     def edges_on(self) -> bool:
@@ -206,7 +214,10 @@ class MapConfig:
     remove_dynamic : drop map points where other scans see free space (moving objects).
     deskew : move each scan's points to where they lay at the frame's time, from the LiDAR's
         motion (the poses) and the dataset's sweep model (:mod:`lsq_calib.deskew`); datasets
-        that state no sweep model (synthetic, already compensated) are used as stored.
+        that state no sweep model (synthetic, already compensated) are used as stored. Off by
+        default: it brings the LiDAR edges closer to the image edges at the truth (KITTI-360
+        10.45 -> 9.57 px), but a full run on the KITTI sample ended 0.206 deg off with it and
+        0.185 deg without (start #2), and KITTI-360 stayed failed.
     remove_moving_objects : find moving objects as clusters registered across neighbouring scans
         (:mod:`lsq_calib.dynamic`), leave their points out of the map, and drop the
         photo-consistency views they occlude. Catches the vehicles alongside at a crawl that
@@ -215,7 +226,7 @@ class MapConfig:
 
     voxel_size_m: float = 0.10
     remove_dynamic: bool = True
-    deskew: bool = True
+    deskew: bool = False
     remove_moving_objects: bool = False
 
     def __post_init__(self) -> None:

@@ -119,14 +119,14 @@ def stack_labelled(images: list[np.ndarray], labels: list[str]) -> np.ndarray:
 
 # ------------------------------------------------------------------------------ edge views
 def image_edges(image_rgb: np.ndarray, low: float = 40.0, high: float = 120.0, blur_sigma: float = 1.0) -> np.ndarray:
-    """(H, W) bool Canny edges of the grey image (8-bit gradient thresholds ``low``, ``high``),
-    dense texture removed: at the defaults, the edges the calibration's edge-alignment term uses."""
+    """(H, W) bool Canny edges of the grey image (8-bit gradient thresholds ``low``, ``high``);
+    at the defaults, the edges the calibration's edge-alignment term uses."""
     import cv2
 
-    from .features.edges import canny_edges, without_texture
+    from .features.edges import canny_edges
 
     gray = cv2.cvtColor(np.asarray(image_rgb, dtype=np.uint8), cv2.COLOR_RGB2GRAY)
-    return without_texture(canny_edges(gray, low, high, blur_sigma))
+    return canny_edges(gray, low, high, blur_sigma)
 
 
 def zbuffer_depth_image(camera: Camera, T_cam_world: np.ndarray, p_world: np.ndarray, fill_px: int = 2,

@@ -198,8 +198,9 @@ def without_texture(edges: np.ndarray, window_px: int = TEXTURE_WINDOW_PX,
     extrinsic, and the edge term pulls the depth edges into the texture. On the KITTI-360
     excerpt (a hedge fills a third of the image) Canny marks 12 % of the pixels, 5.9 % are kept;
     the coarse edges stage from five 2 deg starts then ends 0.5-1.6 deg from the truth instead
-    of 1.8-7.6 deg. On the KITTI sample (cars, trucks, poles) 6.6 % -> 5.5 %, and the same stage
-    and the edge term alone change by at most 0.05 deg.
+    of 1.8-7.6 deg. On the KITTI sample (cars, trucks, poles) 6.6 % -> 5.5 %: the same stage and
+    the edge term alone change by at most 0.05 deg, full runs by 0.02-0.11 deg (worse), so the
+    calibration uses it only when asked (``image.texture_max_density``).
     """
     import cv2
 
@@ -208,9 +209,11 @@ def without_texture(edges: np.ndarray, window_px: int = TEXTURE_WINDOW_PX,
     return edges & (density <= max_density)
 
 
-def structure_edges(gray: np.ndarray) -> np.ndarray:
-    """(H, W) bool image edges the edge term matches: :func:`canny_edges` :func:`without_texture`."""
-    return without_texture(canny_edges(gray))
+def structure_edges(gray: np.ndarray, max_density: float = 0.0) -> np.ndarray:
+    """(H, W) bool image edges the edge term matches: :func:`canny_edges`, and with ``max_density``
+    > 0 :func:`without_texture` at that density."""
+    edges = canny_edges(gray)
+    return without_texture(edges, max_density=max_density) if max_density > 0 else edges
 
 
 def distance_field(edges: np.ndarray, max_px: float, smooth_sigma: float = 1.0) -> np.ndarray:
