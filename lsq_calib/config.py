@@ -132,7 +132,7 @@ class ImageConfig:
     texture_max_density : drop the image edges where more than this fraction of a 15 px window
         are edges (dense texture: a hedge, foliage; :func:`lsq_calib.features.without_texture`);
         0 keeps every Canny edge. Off by default: 0.25 takes the KITTI-360 excerpt's coarse stage
-        from 1.8-7.6 deg to 0.5-1.6 deg off, but cost the KITTI sample 0.02-0.11 deg (three
+        from 1.8-7.6 deg to 0.5-1.6 deg off, but cost the KITTI sample 0.02-0.05 deg (three
         starts, docs/results.md).
     """
 

@@ -199,7 +199,7 @@ def without_texture(edges: np.ndarray, window_px: int = TEXTURE_WINDOW_PX,
     excerpt (a hedge fills a third of the image) Canny marks 12 % of the pixels, 5.9 % are kept;
     the coarse edges stage from five 2 deg starts then ends 0.5-1.6 deg from the truth instead
     of 1.8-7.6 deg. On the KITTI sample (cars, trucks, poles) 6.6 % -> 5.5 %: the same stage and
-    the edge term alone change by at most 0.05 deg, full runs by 0.02-0.11 deg (worse), so the
+    the edge term alone change by at most 0.05 deg, full runs by 0.02-0.05 deg (worse), so the
     calibration uses it only when asked (``image.texture_max_density``).
     """
     import cv2
