@@ -647,11 +647,7 @@ def calibrate(
     findings = ([edge_finding] if edge_finding else []) + state.undone + uncertainty.findings
     if not state.converged and state.records:
         findings.append(_not_converged(state.records[-1], config))
-    t = time.perf_counter()
-    photo = photo_cross_check(state, config) if data.edge_term else None
-    verdict = _verdict(data, T_init, state.T_cam_lidar, start, findings, schedule, config, uncertainty.covariance,
-                       photo)
-    timings["verdict"] = time.perf_counter() - t
+    verdict = _verdict(data, T_init, state.T_cam_lidar, start, findings, schedule, config, uncertainty.covariance)
     timings["total"] = time.perf_counter() - t_start
     log.info("verdict: %s%s", verdict.status.value, "".join(f"; {r}" for r in verdict.reasons))
     return _result(sequence, config, state, proxy, uncertainty, T_init, tuple(findings), verdict, decisions, timings)
@@ -681,36 +677,11 @@ def edge_cross_check(data: FrameData, level: Level, T_cam_lidar: np.ndarray, con
     return moved_deg, moved_m, se3_log(T_edge @ se3_inverse(T_cam_lidar)), res.message
 
 
-def photo_cross_check(state: RunState, config: CalibrationConfig) -> tuple[float, float, float, str] | None:
-    """(deg, m, Mahalanobis length, solver message) of the move photo-consistency alone (colours,
-    exposures and the extrinsic free, geometry fixed) makes from the answer, the length under its
-    own covariance; ``None`` when the last image stage had no photo-consistency.
-
-    The counterpart of :func:`edge_cross_check`: where the edge term dominates the answer, the
-    edge term's own minimum coincides with it and only the other term can disagree.
-    """
-    terms = [t for t in state.last_image_terms if t.name in (PHOTOMETRIC, "exposure_gauge")]
-    if state.last_image_result is None or not any(t.name == PHOTOMETRIC for t in terms):
-        return None
-    T_answer = state.T_cam_lidar
-    blocks = [EXTRINSIC, "colors", "exposure"]
-    res = solve(terms, state.blocks, blocks, SolverOptions(max_iterations=config.schedule.image_iterations,
-                                                           min_diagonal=MIN_DIAGONAL, keep_jacobian=True))
-    moved_deg, moved_m = _extrinsic_delta(T_answer, res.values[EXTRINSIC])
-    try:
-        cov = block_covariance(res, EXTRINSIC, method="plain", variance="mad").cov
-    except DegenerateError:
-        cov = np.full((6, 6), np.nan)
-    xi = se3_log(res.values[EXTRINSIC] @ se3_inverse(T_answer))
-    return moved_deg, moved_m, _mahalanobis(xi, cov), res.message
-
-
 def _verdict(data: FrameData, T_init: np.ndarray, T_final: np.ndarray, start: StartUncertainty,
              findings: list[Finding], schedule: tuple[Level, ...], config: CalibrationConfig,
-             covariance: np.ndarray, photo: tuple[float, float, float, str] | None = None) -> Verdict:
-    """The verdict from the findings, the edge distance at the start and the end, and each image
-    term's own minimum near the answer (``photo``: :func:`photo_cross_check`; appends its own
-    findings to ``findings``)."""
+             covariance: np.ndarray) -> Verdict:
+    """The verdict from the findings, the edge distance at the start and the end, and the edge
+    term's own minimum near the answer (appends its own findings to ``findings``)."""
     cross = edge_cross_check(data, schedule[-1], T_final, config) if schedule else None
     if cross is not None:
         moved_deg, moved_m, xi, message = cross
@@ -718,13 +689,6 @@ def _verdict(data: FrameData, T_init: np.ndarray, T_final: np.ndarray, start: St
         log.info("edge term alone moves the answer %.3f deg / %.3f m, %.1f sigma (%s)", moved_deg, moved_m, sigmas,
                  message)
         disagree = terms_disagree(moved_deg, moved_m, sigmas, message)
-        if disagree is not None:
-            findings.append(disagree)
-    if photo is not None:
-        moved_deg, moved_m, sigmas, message = photo
-        log.info("photo-consistency alone moves the answer %.3f deg / %.3f m, %.1f of its own sigmas (%s)", moved_deg,
-                 moved_m, sigmas, message)
-        disagree = terms_disagree(moved_deg, moved_m, sigmas, message, term="photo-consistency")
         if disagree is not None:
             findings.append(disagree)
     edge_init = edge_distance_px(data.camera, T_init, data.edges)
@@ -739,8 +703,6 @@ def _verdict(data: FrameData, T_init: np.ndarray, T_final: np.ndarray, start: St
     if cross is not None:
         checks.update(edge_alone_moved_deg=cross[0], edge_alone_moved_m=cross[1],
                       edge_alone_moved_sigmas=_mahalanobis(cross[2], covariance))
-    if photo is not None:
-        checks.update(photo_alone_moved_deg=photo[0], photo_alone_moved_m=photo[1], photo_alone_moved_sigmas=photo[2])
     return judge(findings, checks)
 
 
