@@ -40,9 +40,9 @@ def test_traffic_crawl_is_never_calibrated_while_wrong(traffic_runs) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="issue 16 open: on the crawl one start walks off at half resolution, and the two that "
-                          "end within 0.08 deg / 2 cm fail the photo-consistency cross-check (its own minimum lies "
-                          "2 deg / 0.4 m away); docs/results.md", strict=False)
+@pytest.mark.xfail(reason="issue 16 open: the crawl's answers lie within 0.12 deg / 2.3 cm but its covariance "
+                          "reads translation sigmas of 0.10-0.23 m (poorly_constrained); docs/results.md",
+                   strict=False)
 def test_traffic_crawl_calibrates_from_three_starts(traffic_runs) -> None:
     """The issue's target: every run `calibrated` within 0.15 deg / 3 cm."""
     assert all(status == "calibrated" and e_r <= 0.15 and e_t <= 0.03 for status, e_r, e_t, _ in traffic_runs)
