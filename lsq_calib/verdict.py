@@ -147,17 +147,17 @@ def edges_worse(edge_init_px: float, edge_final_px: float) -> Finding | None:
                    {"edge_init_px": edge_init_px, "edge_final_px": edge_final_px})
 
 
-def terms_disagree(moved_deg: float, moved_m: float, sigmas: float = float("inf"), message: str = "",
-                   term: str = "the edge term") -> Finding | None:
-    """The TERMS_DISAGREE finding when one image term alone (``term``) moves the answer beyond the
-    agreement thresholds and by more than :data:`DISAGREE_SIGMAS` (``sigmas``, the Mahalanobis
-    length of the move under the covariance it is judged by; a move along a direction that
-    covariance leaves open is that, not a disagreement), else ``None``."""
+def terms_disagree(moved_deg: float, moved_m: float, sigmas: float = float("inf"), message: str = ""
+                   ) -> Finding | None:
+    """The TERMS_DISAGREE finding when the edge term alone moves the answer beyond the agreement
+    thresholds and by more than :data:`DISAGREE_SIGMAS` of the answer's own covariance
+    (``sigmas``, the Mahalanobis length of the move; a move along a direction the covariance
+    already calls unconstrained is that, not a disagreement), else ``None``."""
     if (moved_deg <= AGREE_DEG and moved_m <= AGREE_M) or sigmas <= DISAGREE_SIGMAS:
         return None
     return Finding(FindingKind.TERMS_DISAGREE,
-                   f"{term} alone moves the answer {moved_deg:.2f} deg / {moved_m:.3f} m (agreement needs "
+                   f"the edge term alone moves the answer {moved_deg:.2f} deg / {moved_m:.3f} m (agreement needs "
                    f"{AGREE_DEG:g} deg / {AGREE_M:g} m): edge alignment and photo-consistency disagree here, so one of "
                    "them is biased (dense texture, moving objects) and the answer is not to be trusted",
-                   {"term": term, "moved_deg": moved_deg, "moved_m": moved_m, "sigmas": sigmas, "solver": message,
+                   {"moved_deg": moved_deg, "moved_m": moved_m, "sigmas": sigmas, "solver": message,
                     "agree_deg": AGREE_DEG, "agree_m": AGREE_M})
