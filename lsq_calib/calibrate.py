@@ -335,11 +335,10 @@ def level_terms(level: LevelData, proxy: GaussianProxy, config: CalibrationConfi
                                     level.T_world_lidar[t]))
     if frames:
         edge_block = EdgeAlignmentResidual(level.data.camera, frames, max_px, group_cell_m=config.covariance.cell_m)
-        # the loss threshold applies to the weighted residual: at weight_edge = 100 it lies at
-        # 0.4 px, so the term acts as an L1 fit of the edge distance (docs/results.md: a threshold
-        # at 4 px made the edge term dominate and moved the synthetic answer 1.2 -> 2.9 cm)
+        # the loss threshold in units of the whitened residual, from the one in pixels of the level
+        f_scale = np.sqrt(img.weight_edge) * img.edge_loss_px / SIGMA_EDGE_PX
         terms[EDGE_ALIGNMENT] = Term(edge_block, weight=np.sqrt(img.weight_edge) / (SIGMA_EDGE_PX * widen),
-                                     loss=robust.loss, f_scale=robust.f_scale, name=EDGE_ALIGNMENT)
+                                     loss=robust.loss, f_scale=f_scale, name=EDGE_ALIGNMENT)
     if config.experimental.rendered_photometric:
         photo_block = PhotometricResidual(proxy, level.camera, level.T_world_lidar, level.photometric_samples(rng),
                                           RenderConfig())

@@ -126,6 +126,9 @@ class ImageConfig:
     min_views : frames a drawn Gaussian must be seen in.
     edges : the LiDAR depth edges of each frame's scan against the image's Canny edges.
     weight_edge : weight of the edge term relative to photo-consistency (a lambda, unitless).
+    edge_loss_px : the robust loss threshold of the edge term, pixels of edge distance (at
+        every pyramid level, in that level's pixels). 0.4 px puts nearly every edge point in the
+        Huber loss's linear part: an L1 fit of the edge distance.
     edge_min_cells : the edge term is used only when the LiDAR depth edges in view lie in at
         least this many world cells (of ``covariance.cell_m``); otherwise it is switched off and
         the result records that decision.
@@ -141,6 +144,7 @@ class ImageConfig:
     min_views: int = 3
     edges: bool = True
     weight_edge: float = 100.0
+    edge_loss_px: float = 0.4
     edge_min_cells: int = 10
     texture_max_density: float = 0.0
 
@@ -151,6 +155,7 @@ class ImageConfig:
         _check("image", "edges", isinstance(self.edges, bool), "true or false", self.edges)
         _check("image", "weight_edge", _finite(self.weight_edge) and self.weight_edge >= 0, "a number >= 0",
                self.weight_edge)
+        _check("image", "edge_loss_px", _positive(self.edge_loss_px), "a number > 0 (px)", self.edge_loss_px)
         _check("image", "edge_min_cells", _count(self.edge_min_cells, 0), "an integer >= 0", self.edge_min_cells)
         _check("image", "texture_max_density", _finite(self.texture_max_density) and 0 <= self.texture_max_density <= 1,
                "a number in [0, 1]", self.texture_max_density)
