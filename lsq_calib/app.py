@@ -31,7 +31,7 @@ if TYPE_CHECKING:
 LOG_FORMAT = "%(levelname)s %(name)s: %(message)s"
 
 #: dataset kinds the command lines accept
-DATASET_KINDS = ("synthetic", "kitti", "kitti-raw", "kitti360", "folder")
+DATASET_KINDS = ("synthetic", "kitti", "kitti-raw", "kitti360", "folder", "rosbag")
 
 
 def default_camera(kind: str) -> str:
@@ -116,7 +116,7 @@ def command_logging(verbose: int, progress_bars: bool = False) -> Iterator[None]
 def open_sequence(kind: str, *, synthetic: SyntheticConfig | None = None, root: Path | None = None,
                   seq: str | int | None = None, path: Path | None = None, camera: str = "cam2",
                   frames: str | None = None, name: str | None = None, drive: str | int | None = None,
-                  need_ground_truth: bool = False) -> Sequence:
+                  need_ground_truth: bool = False, options: dict[str, Any] | None = None) -> Sequence:
     """The sequence a command names, frame selection applied, with at least 2 frames.
 
     Parameters
@@ -128,6 +128,7 @@ def open_sequence(kind: str, *, synthetic: SyntheticConfig | None = None, root: 
     name : how messages name the dataset (default: the sequence's name).
     need_ground_truth : the sequence must have a ground-truth extrinsic (the evaluation
         measures errors against it).
+    options : keyword options of the kind's opener (the topics of ``"rosbag"``).
 
     Raises
     ------
@@ -142,7 +143,8 @@ def open_sequence(kind: str, *, synthetic: SyntheticConfig | None = None, root: 
     else:
         from .datasets.registry import open_dataset
 
-        sequence = open_dataset(kind, root=root, seq=seq, camera=camera, frames=frames, path=path, drive=drive)
+        sequence = open_dataset(kind, root=root, seq=seq, camera=camera, frames=frames, path=path, drive=drive,
+                                **(options or {}))
     label = name or sequence.name
     if need_ground_truth and sequence.T_cam_lidar_gt is None:
         raise ConfigError(f"{label} ({sequence.name}) has no ground-truth extrinsic: "

@@ -1,7 +1,8 @@
 """Command line: parse arguments, call the pipeline, map known errors to messages and exit codes.
 
 ``lsq-calib [options]`` calibrates; ``lsq-calib eval [options]`` runs the evaluation harness
-(:func:`lsq_calib.eval.main`).
+(:func:`lsq_calib.eval.main`); ``lsq-calib convert`` writes a ROS bag out in the folder format
+(:mod:`lsq_calib.convert`).
 
 Exit codes: 0 success, 1 other lsq_calib error, 2 bad input file/folder, 3 bad option or
 configuration, 4 degenerate data, or a ``poorly_constrained`` result (a direction the data leave
@@ -31,7 +32,8 @@ EXIT_CODES_HELP = (
     "starts disagree (files written first), "
     "130 interrupted. "
     "The evaluation harness: lsq-calib eval --help; many jobs on Dask: lsq-calib batch --help; "
-    "does an extrinsic in service still hold: lsq-calib check --help."
+    "does an extrinsic in service still hold: lsq-calib check --help; "
+    "a ROS bag written out in the folder format: lsq-calib convert --help."
 )
 
 
@@ -54,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="kind of data: the built-in synthetic scene, KITTI odometry (--root, --seq), "
         "a KITTI raw drive (--path DRIVE_DIR), KITTI-360 (--root R [--drive N]), "
-        "or the generic folder format (--path DIR); default: synthetic",
+        "the generic folder format (--path DIR), or a ROS 1/ROS 2 bag (--path BAG); default: synthetic",
     )
     p.add_argument("--seq", default="0", help="KITTI odometry sequence number (5 or 05)")
     p.add_argument(
@@ -67,7 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--drive", default=None,
                    help="KITTI-360 drive under --root: folder name (2013_05_28_drive_0000_sync) or number (0); "
                    "may be left out when the root holds one drive")
-    p.add_argument("--path", type=Path, default=None, help="folder of a KITTI raw drive or of the generic format")
+    p.add_argument("--path", type=Path, default=None, help="folder of a KITTI raw drive or of the generic format, or a ROS bag (.bag file or ROS 2 bag folder)")
     p.add_argument("--frames", default=None, help="frame selection start:stop:step, e.g. 0:40:1 (default: all)")
     p.add_argument("--camera", default=None, choices=["cam0", "cam1", "cam2", "cam3"],
                    help="camera to calibrate: KITTI cam2 (default) or cam3; KITTI-360 cam0 (default, left) or cam1")
@@ -101,6 +103,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None, help="result folder (default: outputs/<dataset>-<time>)")
     p.add_argument("--force", action="store_true", help="allow writing into an existing, non-empty result folder")
     p.add_argument("-v", "--verbose", action="count", default=0, help="show the log (-vv for debug)")
+    from .convert import add_bag_options
+
+    add_bag_options(p)
     return p
 
 
@@ -123,6 +128,10 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "eval":
         return _run_eval(argv[1:])
+    if argv and argv[0] == "convert":
+        from . import convert
+
+        return convert.main(argv[1:])
     if argv and argv[0] == "diag":
         from . import diag
 
@@ -147,6 +156,7 @@ def run_config_from_args(args: argparse.Namespace) -> RunConfig:
 
     from .ablations import parse_ablations, with_ablations
     from .config_file import merge_config_file
+    from .convert import bag_options_from_args
     from .datasets.synthetic import PRESETS
     from .errors import ConfigError
     from .initial import start_uncertainty
@@ -164,6 +174,7 @@ def run_config_from_args(args: argparse.Namespace) -> RunConfig:
         frames=args.frames,
         camera=args.camera or default_camera(args.dataset or "synthetic"),
         drive=args.drive,
+        dataset_options=bag_options_from_args(args) if args.dataset == "rosbag" else {},
         init=args.init,
         init_uncertainty=args.init_uncertainty,
         starts=args.starts,

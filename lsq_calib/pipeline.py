@@ -47,6 +47,7 @@ class RunConfig:
     Attributes
     ----------
     dataset, seq, root, path, frames, camera, drive : which data (see :func:`lsq_calib.app.open_sequence`).
+    dataset_options : the kind's own options (``rosbag``: topics, pairing tolerance, intrinsics).
     init : ``--init`` specification (:func:`lsq_calib.initial.resolve_initial_extrinsic`).
     seed : seed of the initial perturbation (the calibration's own seed is ``calibration.seed``).
     out, force : result folder, and whether a non-empty one may be written into.
@@ -70,6 +71,7 @@ class RunConfig:
     frames: str | None = None
     camera: str = "cam2"
     drive: str | int | None = None
+    dataset_options: dict[str, Any] = field(default_factory=dict)
     init: str = "auto"
     init_uncertainty: str | None = None
     starts: int = 1
@@ -304,7 +306,8 @@ def run(config: RunConfig, show_progress: bool = False) -> RunSummary:
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     sequence = open_sequence(config.dataset, synthetic=config.synthetic, root=config.root, seq=config.seq,
-                             path=config.path, camera=config.camera, frames=config.frames, drive=config.drive)
+                             path=config.path, camera=config.camera, frames=config.frames, drive=config.drive,
+                             options=config.dataset_options)
     out_dir = prepare_out_dir(config.out, config.dataset, config.force)
     timings["load"] = time.perf_counter() - t0
     log.info("dataset %s: %d frames, camera %dx%d", sequence.name, len(sequence), sequence.camera.width, sequence.camera.height)

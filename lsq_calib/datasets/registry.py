@@ -18,6 +18,10 @@ Kinds here:
   ``camera`` (``cam0`` or ``cam1``).
 * ``"folder"``: the generic folder format of :mod:`lsq_calib.datasets.folder`; ``path``.
 * ``"synthetic"``: the built-in synthetic scene (default preset), built once and cached.
+* ``"rosbag"``: a ROS 1 ``.bag`` or ROS 2 bag folder (:mod:`lsq_calib.datasets.rosbag`); ``path``,
+  and the options of :class:`~lsq_calib.datasets.rosbag.BagOptions` as keywords.
+
+Keyword options beyond the common ones (``**options`` of :func:`open_dataset`) reach the opener.
 """
 from __future__ import annotations
 
@@ -60,6 +64,19 @@ def _open_folder(*, path: str | Path | None, frames: Any, **_: Any) -> Sequence:
     return load_folder(path, frames=frames)
 
 
+def _open_rosbag(*, path: str | Path | None, frames: Any, image_topic: str | None = None,
+                 points_topic: str | None = None, info_topic: str | None = None, poses_topic: str | None = None,
+                 intrinsics: str | Path | None = None, pair_tolerance_ms: float = 20.0, **_: Any) -> Sequence:
+    if path is None:
+        raise ConfigError("dataset 'rosbag' needs path: a ROS 1 .bag file or a ROS 2 bag folder")
+    from .rosbag import BagOptions, load_rosbag  # imports rosbags: only when asked for
+
+    options = BagOptions(image_topic=image_topic, points_topic=points_topic, info_topic=info_topic,
+                         poses_topic=poses_topic, intrinsics=None if intrinsics is None else Path(intrinsics),
+                         pair_tolerance_ms=float(pair_tolerance_ms))
+    return load_rosbag(path, options, frames=frames)
+
+
 def _open_synthetic(*, frames: Any, **_: Any) -> Sequence:
     from .synthetic import load_synthetic  # imports open3d's ray caster: only when asked for
 
@@ -72,6 +89,7 @@ DATASETS: dict[str, DatasetOpener] = {
     "kitti-raw": _open_kitti_raw,
     "kitti360": _open_kitti360,
     "folder": _open_folder,
+    "rosbag": _open_rosbag,
 }
 
 
@@ -84,6 +102,7 @@ def open_dataset(
     frames: slice | str | None = None,
     path: str | Path | None = None,
     drive: int | str | None = None,
+    **options: Any,
 ) -> Sequence:
     """Open a dataset of a registered ``kind`` (see ``DATASETS``).
 
@@ -100,4 +119,4 @@ def open_dataset(
     if isinstance(frames, str):
         frames = parse_frame_selection(frames)  # ConfigError when malformed
     extra = {} if drive is None else {"drive": drive}  # only the kinds with drives take one
-    return opener(root=root, seq=seq, camera=camera, frames=frames, path=path, **extra)
+    return opener(root=root, seq=seq, camera=camera, frames=frames, path=path, **extra, **options)

@@ -82,7 +82,8 @@ def parse_dataset_spec(text: str, root: Path | None = None) -> DatasetSpec:
         what = {"kitti": "a sequence number (kitti:05, with --root) or a sequence folder",
                 "kitti-raw": "the drive folder (kitti-raw:.../2011_09_26_drive_0060_sync)",
                 "kitti360": "the KITTI-360 root (kitti360:ROOT, holding calibration/ and data_2d_raw/)",
-                "folder": "the folder (folder:DIR)"}[kind]
+                "folder": "the folder (folder:DIR)",
+                "rosbag": "the bag (rosbag:BAG, a ROS 1 .bag or a ROS 2 bag folder; topics found by type)"}[kind]
         raise ConfigError(f"dataset spec '{text}' needs {what}")
     if kind == "kitti":
         if arg.isdigit():
