@@ -210,6 +210,11 @@ def test_bag_round_trip(scene, tmp_path: Path, storage: str) -> None:
     assert manifest["point_times"] and manifest["image_topic"] == "/camera/image_raw"
     times = np.load(folder / "scan_times" / "000001.npy")
     np.testing.assert_allclose(times, np.linspace(0.0, 0.09, len(scene.scan(1))), atol=1e-9)
+    if storage == "mcap":  # a bare .mcap file, without its folder's metadata.yaml, reads the same
+        bare = tmp_path / "bare.mcap"
+        bare.write_bytes(next(bag.glob("*.mcap")).read_bytes())
+        alone = rosbag.load_rosbag(bare, rosbag.BagOptions(poses_topic="/odom"), cache_dir=tmp_path / "bare_cache")
+        assert len(alone) == len(seq) and np.array_equal(alone.scan(2), seq.scan(2))
     # a second open reuses the extraction
     again = rosbag.load_rosbag(bag, rosbag.BagOptions(poses_topic="/odom"), cache_dir=tmp_path / "cache")
     assert again.image_paths == seq.image_paths and len(list((tmp_path / "cache").iterdir())) == 1
@@ -338,8 +343,23 @@ def test_decode_image_encodings(rng: np.random.Generator) -> None:
     for big in (False, True):
         out = rosbag.decode_image(_raw_image("mono16", deep, big=big, pad=2), "x")
         assert out.dtype == np.uint16 and np.array_equal(out, deep)
-    with pytest.raises(InputError, match="x: image encoding 'bayer_rggb8' is not read"):
-        rosbag.decode_image(_raw_image("bayer_rggb8", grey), "x")
+    with pytest.raises(InputError, match="x: image encoding 'yuv422' is not read"):
+        rosbag.decode_image(_raw_image("yuv422", grey), "x")
+
+
+@pytest.mark.parametrize("pattern", ["rggb", "bggr", "gbrg", "grbg"])
+def test_decode_bayer(pattern: str) -> None:
+    """A smooth image mosaicked in each pattern comes back (OpenCV's bilinear demosaicing is
+    exact on it away from the border)."""
+    v, u = np.mgrid[0:40, 0:60]
+    rgb = cv2.GaussianBlur(np.stack([(u * 4) % 256, (v * 6) % 256, ((u + v) * 2) % 256], -1).astype(np.uint8),
+                           (7, 7), 3)
+    mosaic = np.zeros(rgb.shape[:2], np.uint8)
+    for dy in (0, 1):
+        for dx in (0, 1):
+            mosaic[dy::2, dx::2] = rgb[dy::2, dx::2, "rgb".index(pattern[2 * dy + dx])]
+    out = rosbag.decode_image(_raw_image(f"bayer_{pattern}8", mosaic), "x")
+    assert out.shape == rgb.shape and np.abs(out.astype(int) - rgb)[4:-4, 4:-4].max() <= 1
 
 
 def test_decode_pointcloud2_big_endian_float64_rows() -> None:
@@ -349,7 +369,7 @@ def test_decode_pointcloud2_big_endian_float64_rows() -> None:
     rec = np.zeros(4, dtype=np.dtype({"names": ["x", "y", "z", "timestamp"], "formats": [">f8"] * 3 + [">f8"],
                                       "offsets": [0, 8, 16, 24], "itemsize": 40}))
     rec["x"], rec["y"], rec["z"] = pts.T
-    rec["timestamp"] = stamp + np.array([0.0, 0.01, 0.02, 0.03])  # absolute times
+    rec["timestamp"] = stamp + np.array([0.0, 0.01, 0.02, 0.03])  # absolute times, seconds
     rows = rec.tobytes()
     data = np.frombuffer(rows[:80] + b"\0" * 8 + rows[80:] + b"\0" * 8, np.uint8)  # 2 rows of 2, row padding
     pf = "sensor_msgs/msg/PointField"
@@ -360,6 +380,11 @@ def test_decode_pointcloud2_big_endian_float64_rows() -> None:
     np.testing.assert_array_equal(points[:, :3], pts[[0, 2, 3]].astype(np.float32))
     assert np.all(points[:, 3] == 0)
     np.testing.assert_allclose(times, [0.0, 0.02, 0.03], atol=1e-6)
+    # absolute times in nanoseconds, as float64 (some drivers)
+    rec["timestamp"] = (stamp + np.array([0.0, 0.01, 0.02, 0.03])) * 1e9
+    rows = rec.tobytes()
+    msg.data = np.frombuffer(rows[:80] + b"\0" * 8 + rows[80:] + b"\0" * 8, np.uint8)
+    np.testing.assert_allclose(rosbag.decode_pointcloud2(msg, "x")[1], [0.0, 0.02, 0.03], atol=1e-6)
 
 
 def test_interpolate_poses() -> None:

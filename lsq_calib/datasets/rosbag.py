@@ -70,7 +70,14 @@ IMAGE_ENCODINGS: dict[str, tuple[int, str, str]] = {
     "rgb8": (3, "u1", "rgb"), "bgr8": (3, "u1", "bgr"), "8uc3": (3, "u1", "bgr"),
     "rgba8": (4, "u1", "rgba"), "bgra8": (4, "u1", "bgra"),
     "rgb16": (3, "u2", "rgb"), "bgr16": (3, "u2", "bgr"),
+    "bayer_rggb8": (1, "u1", "bayer_rggb"), "bayer_bggr8": (1, "u1", "bayer_bggr"),
+    "bayer_gbrg8": (1, "u1", "bayer_gbrg"), "bayer_grbg8": (1, "u1", "bayer_grbg"),
 }
+
+#: OpenCV's demosaicing code of each Bayer pattern (OpenCV names a pattern by its second row:
+#: RGGB is ``BayerBG``, as cv_bridge maps them; checked on a mosaicked image in the tests)
+_BAYER_CODES = {"bayer_rggb": "COLOR_BayerBG2RGB", "bayer_bggr": "COLOR_BayerRG2RGB",
+                "bayer_gbrg": "COLOR_BayerGR2RGB", "bayer_grbg": "COLOR_BayerGB2RGB"}
 
 #: ``sensor_msgs/PointField`` datatypes
 _POINT_DATATYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
@@ -108,16 +115,17 @@ class BagOptions:
 
 # ------------------------------------------------------------------------------ opening
 def _bag_paths(bag: Path) -> list[Path]:
-    """What ``AnyReader`` opens: a ROS 1 ``.bag`` file or a ROS 2 bag folder (a ``.db3`` or
-    ``.mcap`` file inside one stands for its folder)."""
+    """What ``AnyReader`` opens: a ROS 1 ``.bag`` file, a ROS 2 bag folder (a ``.db3`` or
+    ``.mcap`` file inside one stands for its folder), or a bare ``.mcap`` file."""
     if not bag.exists():
         raise InputError(bag, "bag not found (a ROS 1 .bag file or a ROS 2 bag folder with metadata.yaml)")
     if bag.is_file() and bag.suffix in (".db3", ".mcap") and (bag.parent / "metadata.yaml").is_file():
         bag = bag.parent
     if bag.is_dir() and not (bag / "metadata.yaml").is_file():
         raise InputError(bag, "not a ROS 2 bag folder (no metadata.yaml)")
-    if bag.is_file() and bag.suffix != ".bag":
-        raise InputError(bag, f"not a bag: a ROS 1 bag ends in .bag, a ROS 2 bag is a folder (got '{bag.suffix}')")
+    if bag.is_file() and bag.suffix not in (".bag", ".mcap"):
+        raise InputError(bag, f"not a bag: a ROS 1 bag ends in .bag, a ROS 2 bag is a folder or an .mcap file "
+                         f"(got '{bag.suffix}')")
     return [bag]
 
 
@@ -212,14 +220,16 @@ def choose_topic(bag: Path, topics: dict[str, str], types: tuple[str, ...], give
 
 # ------------------------------------------------------------------------------ decoding
 def decode_image(msg: Any, where: str) -> np.ndarray:
-    """A ``sensor_msgs/Image`` as stored: uint8 or uint16, (H, W) grey or (H, W, 3) RGB.
+    """A ``sensor_msgs/Image`` as stored: uint8 or uint16, (H, W) grey or (H, W, 3) RGB (Bayer
+    mosaics demosaicked by OpenCV).
 
     ``where`` names the bag and topic in errors (:class:`InputError`).
     """
     encoding = str(msg.encoding).lower()
     if encoding not in IMAGE_ENCODINGS:
         raise InputError(where, f"image encoding '{msg.encoding}' is not read "
-                         f"(read: {', '.join(k for k in IMAGE_ENCODINGS if not k[0].isdigit())}, 8UC1, 8UC3, 16UC1)")
+                         f"(read: {', '.join(k for k in IMAGE_ENCODINGS if not k[0].isdigit())}, 8UC1, 8UC3, "
+                         "16UC1)")
     channels, kind, order = IMAGE_ENCODINGS[encoding]
     h, w, step = int(msg.height), int(msg.width), int(msg.step)
     dtype = np.dtype(kind).newbyteorder(">" if msg.is_bigendian else "<")
@@ -231,6 +241,10 @@ def decode_image(msg: Any, where: str) -> np.ndarray:
     pixels = pixels.astype(dtype.newbyteorder("="))
     if order == "grey":
         return pixels[:, :, 0]
+    if order in _BAYER_CODES:
+        import cv2
+
+        return cv2.cvtColor(np.ascontiguousarray(pixels[:, :, 0]), getattr(cv2, _BAYER_CODES[order]))
     if order in ("bgr", "bgra"):
         pixels = pixels[:, :, [2, 1, 0]]
     return np.ascontiguousarray(pixels[:, :, :3])
@@ -259,8 +273,8 @@ def decode_pointcloud2(msg: Any, where: str, stamp: float | None = None) -> tupl
         a non-finite coordinate are dropped.
     times : (M,) float64 seconds relative to ``stamp`` (the message's header stamp when
         ``None``) from the field ``time``, ``t`` or ``timestamp``, or ``None`` without one.
-        Integer fields are taken as nanoseconds, float fields as seconds; values above 1e6 s
-        are absolute times and have the stamp subtracted.
+        Integer fields are taken as nanoseconds, float fields as seconds unless above 1e12 (then
+        nanoseconds); times above 1e6 s are absolute and have the stamp subtracted.
     """
     fields = {f.name: f for f in msg.fields}
     missing = [c for c in "xyz" if c not in fields]
@@ -298,11 +312,12 @@ def decode_pointcloud2(msg: Any, where: str, stamp: float | None = None) -> tupl
     times = None
     time_name = next((n for n in wanted if n in _TIME_FIELDS), None)
     if time_name is not None:
-        raw = cloud[time_name]
-        times = raw.astype(np.float64) * (1e-9 if raw.dtype.kind in "iu" else 1.0)
-        ref = stamp_seconds(msg.header) if stamp is None else stamp
-        if times.size and np.nanmedian(np.abs(times)) > 1e6:
-            times = times - ref
+        raw = cloud[time_name].astype(np.float64)
+        size = float(np.nanmedian(np.abs(raw))) if raw.size else 0.0
+        nanoseconds = cloud[time_name].dtype.kind in "iu" or size > 1e12
+        times = raw * 1e-9 if nanoseconds else raw
+        if size * (1e-9 if nanoseconds else 1.0) > 1e6:  # absolute times
+            times = times - (stamp_seconds(msg.header) if stamp is None else stamp)
     finite = np.all(np.isfinite(points[:, :3]), axis=1)
     if not finite.all():
         points = points[finite]
