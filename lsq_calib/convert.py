@@ -34,7 +34,8 @@ def add_bag_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--intrinsics", type=Path, default=None, metavar="FILE",
                        help="intrinsics file (as the folder format's intrinsics.yaml) instead of CameraInfo")
     group.add_argument("--poses-topic", default=None, metavar="TOPIC",
-                       help="nav_msgs/Odometry topic of the LiDAR (or of a frame tied to it by /tf_static), "
+                       help="nav_msgs/Odometry topic, or /tf, with the poses of the LiDAR (or of a frame tied to it "
+                       "by /tf_static), "
                        "interpolated to the scan stamps (default: none, LiDAR odometry runs)")
     group.add_argument("--pair-tolerance-ms", type=float, default=20.0, metavar="MS", help=PAIR_TOLERANCE_HELP)
 

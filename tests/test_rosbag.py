@@ -463,3 +463,22 @@ def test_poses_cover_part_of_the_bag(scene, tmp_path: Path) -> None:
     manifest = rosbag.extract_bag(bag, tmp_path / "out", rosbag.BagOptions(poses_topic="/lidar/odom"))
     assert manifest["frames"] == len(scene) - 1 and manifest["dropped"]["scans_outside_poses"] == 1
     np.testing.assert_allclose(load_folder(tmp_path / "out").T_world_lidar, np.tile(np.eye(4), (2, 1, 1)), atol=1e-12)
+
+
+def test_poses_from_tf(scene, tmp_path: Path) -> None:
+    """/tf with map -> odom (fixed) and odom -> base_link (moving): the edge that ends at a frame
+    tied to the LiDAR is the pose, moved to the LiDAR through /tf_static."""
+    ts = _typestore("ros1")
+    more = []
+    for i in range(len(scene)):
+        t = T0 + float(scene.timestamps[i])
+        msg = _tf_static(ts, "odom", "base_link", scene.T_world_lidar[i] @ np.linalg.inv(T_BASE_LIDAR))
+        msg.transforms[0].header = _header(ts, t, "odom")
+        also = _tf_static(ts, "map", "odom", np.eye(4)).transforms[0]
+        also.header = _header(ts, t, "map")
+        msg.transforms.append(also)
+        more.append(("/tf", "tf2_msgs/msg/TFMessage", t, msg))
+    bag = scene_bag(tmp_path, scene, "ros1", more=more)
+    manifest = rosbag.extract_bag(bag, tmp_path / "out", rosbag.BagOptions(poses_topic="/tf"))
+    assert "tf odom -> base_link via /tf_static base_link -> lidar" in manifest["pose_source"]
+    np.testing.assert_allclose(load_folder(tmp_path / "out").T_world_lidar, scene.T_world_lidar, atol=1e-9)

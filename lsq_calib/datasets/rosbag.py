@@ -12,8 +12,9 @@ What is read
   with a NaN or infinite coordinate are dropped;
 * the intrinsics from ``sensor_msgs/CameraInfo`` (its first message) or an intrinsics file
   (:meth:`lsq_calib.camera.Camera.from_file`); see :func:`camera_from_info` for distortion;
-* optional LiDAR poses from a ``nav_msgs/Odometry`` topic, interpolated to the scan stamps
-  (linear in position, slerp in rotation); without them the pipeline runs its LiDAR odometry;
+* optional LiDAR poses from a ``nav_msgs/Odometry`` topic or ``/tf`` (:func:`_read_poses`),
+  interpolated to the scan stamps (linear in position, slerp in rotation); without them the
+  pipeline runs its LiDAR odometry;
 * ``/tf_static`` (``tf2_msgs/TFMessage``): the transform between the image's and the cloud's
   ``frame_id`` becomes the initial guess ``T_cam_lidar_init`` (``--init auto``), and the one
   between the odometry's ``child_frame_id`` and the LiDAR frame maps its poses to the LiDAR.
@@ -99,8 +100,8 @@ class BagOptions:
         ``PointCloud2`` topics; ``None``: the bag's only topic of that type.
     info_topic : the ``CameraInfo`` topic; ``None``: the bag's only one, or the one beside the
         image topic (``<namespace>/camera_info``) when there are several.
-    poses_topic : a ``nav_msgs/Odometry`` topic with the LiDAR's (or a frame rigidly attached
-        to it, through ``/tf_static``) poses; ``None``: no poses (LiDAR odometry runs).
+    poses_topic : a ``nav_msgs/Odometry`` topic, or ``/tf``, with the poses of the LiDAR (or of
+        a frame ``/tf_static`` ties to it); ``None``: no poses (LiDAR odometry runs).
     intrinsics : an intrinsics file used instead of ``CameraInfo``.
     pair_tolerance_ms : an image and a scan further apart in stamp are not paired.
     """
@@ -490,18 +491,42 @@ def _write_image(path: Path, img: np.ndarray) -> None:
 
 
 def _read_poses(bag: _Bag, topic: str, lidar_frame: str, tf: StaticTransforms) -> tuple[np.ndarray, np.ndarray, str]:
-    """``(stamps (M,), T_world_lidar (M, 4, 4), source)`` of an Odometry topic, sorted."""
+    """``(stamps (M,), T_world_lidar (M, 4, 4), source)`` of a poses topic, sorted by stamp.
+
+    ``nav_msgs/Odometry``: the pose of ``child_frame_id`` in ``header.frame_id``.
+    ``tf2_msgs/TFMessage`` (``/tf``): the one transform ``parent -> child`` whose child is the
+    LiDAR frame or tied to it by ``/tf_static`` (``odom -> base_link``), ``parent`` the world.
+    Either way the child is moved to the LiDAR frame through ``/tf_static``.
+    """
     where = f"{bag.path}: {topic}"
-    stamps, poses, child = [], [], None
+    series: dict[tuple[str, str], list[tuple[float, np.ndarray]]] = {}
+    kind = bag.topics[topic]
     for msg in bag.messages(topic):
-        stamps.append(stamp_seconds(msg.header))
-        child = _frame(msg.child_frame_id)
-        try:
-            poses.append(transform_from(msg.pose.pose.position, msg.pose.pose.orientation))
-        except ValueError as exc:
-            raise InputError(where, f"pose at {stamps[-1]:.6f} s: {exc}") from None
-    if not poses:
-        raise InputError(where, "the odometry topic has no messages")
+        if kind == ODOMETRY_TYPE:
+            items = [(_frame(msg.header.frame_id), _frame(msg.child_frame_id), stamp_seconds(msg.header),
+                      msg.pose.pose.position, msg.pose.pose.orientation)]
+        else:
+            items = [(_frame(t.header.frame_id), _frame(t.child_frame_id), stamp_seconds(t.header),
+                      t.transform.translation, t.transform.rotation) for t in msg.transforms]
+        for parent, child, stamp, position, orientation in items:
+            try:
+                series.setdefault((parent, child), []).append((stamp, transform_from(position, orientation)))
+            except ValueError as exc:
+                raise InputError(where, f"pose of '{child}' at {stamp:.6f} s: {exc}") from None
+    if not series:
+        raise InputError(where, "the poses topic has no messages")
+    if kind == ODOMETRY_TYPE:
+        if len({child for _, child in series}) > 1:
+            raise InputError(where, f"odometry of several frames ({', '.join(sorted({c for _, c in series}))})")
+        candidates = list(series)
+    else:
+        candidates = [edge for edge in series if edge[1] == lidar_frame or tf.lookup(edge[1], lidar_frame) is not None]
+        if len(candidates) != 1:
+            listed = ", ".join(f"{p} -> {c}" for p, c in sorted(series))
+            problem = "none" if not candidates else "several"
+            raise InputError(where, f"{problem} of its transforms ({listed}) end in the LiDAR frame '{lidar_frame}' "
+                             "or a frame /tf_static ties to it")
+    parent, child = candidates[0]
     T_child_lidar = np.eye(4)
     if child and child != lidar_frame:
         found = tf.lookup(child, lidar_frame)
@@ -509,10 +534,13 @@ def _read_poses(bag: _Bag, topic: str, lidar_frame: str, tf: StaticTransforms) -
             raise InputError(where, f"odometry of frame '{child}', scans in '{lidar_frame}', and /tf_static does not "
                              "relate them")
         T_child_lidar = found
-    unique, order = np.unique(np.asarray(stamps), return_index=True)  # sorted, a repeated stamp once
-    T = np.stack(poses)[order] @ T_child_lidar
+    stamps = np.array([stamp for stamp, _ in series[(parent, child)]])
+    poses = np.stack([T for _, T in series[(parent, child)]])
+    unique, order = np.unique(stamps, return_index=True)  # sorted, a repeated stamp once
+    T = poses[order] @ T_child_lidar
     via = f" via /tf_static {child} -> {lidar_frame}" if child and child != lidar_frame else ""
-    return unique, T, f"{topic} (nav_msgs/Odometry{via}, interpolated to the scan stamps)"
+    what = "nav_msgs/Odometry" if kind == ODOMETRY_TYPE else f"tf {parent} -> {child}"
+    return unique, T, f"{topic} ({what}{via}, interpolated to the scan stamps)"
 
 
 def extract_bag(bag: str | Path, out: str | Path, options: BagOptions = BagOptions(), force: bool = False) -> dict[str, Any]:
@@ -602,7 +630,8 @@ def extract_bag(bag: str | Path, out: str | Path, options: BagOptions = BagOptio
 
             pose_source, T_world_lidar = "none", None
             if options.poses_topic is not None:
-                choose_topic(bag_path, opened.topics, (ODOMETRY_TYPE,), options.poses_topic, "odometry", "--poses-topic")
+                choose_topic(bag_path, opened.topics, (ODOMETRY_TYPE, TF_TYPE), options.poses_topic, "poses",
+                             "--poses-topic")
                 pose_stamps, T_pose, pose_source = _read_poses(opened, options.poses_topic, lidar_frame, tf)
                 inside = [(i, j) for i, j in kept
                           if pose_stamps[0] - 1e-6 <= scan_stamps[j] <= pose_stamps[-1] + 1e-6]
