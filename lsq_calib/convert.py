@@ -76,7 +76,7 @@ def main(argv: list[str]) -> int:
         return int(exc.code or 0)
     with command_logging(args.verbose):
         try:
-            from .datasets.rosbag import BagOptions, extract_bag
+            from .datasets.rosbag import BagOptions, describe_dropped, extract_bag
 
             opts = bag_options_from_args(args)
             options = BagOptions(**{**opts, "intrinsics": args.intrinsics})
@@ -84,7 +84,7 @@ def main(argv: list[str]) -> int:
         except LsqCalibError as exc:
             print(f"lsq-calib: error: {exc}", file=sys.stderr)
             return exc.exit_code
-    dropped = ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in manifest["dropped"].items() if v) or "none"
+    dropped = describe_dropped(manifest)
     print(f"{args.out}: {manifest['frames']} frames from {manifest['image_topic']} and {manifest['points_topic']} "
           f"(dropped: {dropped}; poses: {manifest['pose_source']}; initial extrinsic: "
           f"{manifest['extrinsic_init'] or 'none'})")

@@ -404,7 +404,8 @@ def test_convert_round_trip(scene, tmp_path: Path, capsys: pytest.CaptureFixture
     out = tmp_path / "folder"
     assert cli_main(["convert", "--dataset", "rosbag", "--path", str(bag), "--out", str(out),
                      "--poses-topic", "/odom"]) == 0
-    assert "3 frames" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "3 frames" in printed and "dropped: 1 image without a scan within 20 ms, 1 scan without an image" in printed
     seq = load_folder(out)
     assert len(seq) == len(scene) and seq.pose_source == "poses.txt"
     assert np.array_equal(seq.image(1), scene.image(1)) and np.array_equal(seq.scan(1), scene.scan(1))

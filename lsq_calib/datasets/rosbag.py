@@ -642,7 +642,8 @@ def extract_bag(bag: str | Path, out: str | Path, options: BagOptions = BagOptio
                     at = np.clip([scan_stamps[j] for _, j in kept], pose_stamps[0], pose_stamps[-1])
                     T_world_lidar = interpolate_poses(pose_stamps, T_pose, at)
             if not kept:
-                raise InputError(bag_path, f"no frame left of {len(pairs)} pairs (dropped: {dropped})")
+                raise InputError(bag_path, f"no frame left of {len(pairs)} pairs (dropped "
+                                 f"{describe_dropped({'dropped': dropped, 'pair_tolerance_ms': options.pair_tolerance_ms})})")
 
             for sub in ("images", "scans", "scan_times"):
                 (tmp / sub).mkdir()
@@ -685,9 +686,20 @@ def extract_bag(bag: str | Path, out: str | Path, options: BagOptions = BagOptio
             _replace_folder(tmp, out)
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
-    log.info("bag %s: %d frames from %s and %s (%d images, %d scans; dropped %s)", bag_path, len(frames),
-             image_topic, points_topic, len(image_stamps), len(scan_stamps), dropped)
+    log.info("bag %s: %d frames from %s and %s (%d images, %d scans; dropped: %s)", bag_path, len(frames),
+             image_topic, points_topic, len(image_stamps), len(scan_stamps), describe_dropped(manifest))
     return manifest
+
+
+def describe_dropped(manifest: dict[str, Any]) -> str:
+    """The frames a bag's extraction dropped, in words (``"none"`` when it dropped none)."""
+    tol = f"{manifest['pair_tolerance_ms']:g} ms"
+    words = {"images_unpaired": ("image", f"without a scan within {tol}"),
+             "scans_unpaired": ("scan", f"without an image within {tol}"),
+             "scans_empty": ("scan", "without a finite point"),
+             "scans_outside_poses": ("scan", "outside the poses' time span")}
+    parts = [f"{n} {words[k][0]}{'s' if n != 1 else ''} {words[k][1]}" for k, n in manifest["dropped"].items() if n]
+    return ", ".join(parts) or "none"
 
 
 def _info_topic_name(bag: _Bag, image_topic: str) -> str | None:
@@ -806,10 +818,8 @@ def load_rosbag(bag: str | Path, options: BagOptions = BagOptions(), frames: sli
     else:
         folder.parent.mkdir(parents=True, exist_ok=True)
         manifest = extract_bag(bag, folder, options, force=True)
-    dropped = {k: v for k, v in manifest["dropped"].items() if v}
-    if dropped:
-        log.warning("bag %s: %s dropped (no partner within %g ms, or no pose)", bag,
-                    ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in dropped.items()), manifest["pair_tolerance_ms"])
+    if any(manifest["dropped"].values()):
+        log.warning("bag %s: %d frames; dropped %s", bag, manifest["frames"], describe_dropped(manifest))
     sequence = load_folder(folder)
     if sequence.camera.has_distortion:
         # the renderer takes undistorted pinholes only (lsq_calib.projection): say so now, before
