@@ -292,6 +292,14 @@ def test_bad_bags(scene, tmp_path: Path) -> None:
         rosbag.extract_bag(bag, tmp_path / "out", rosbag.BagOptions(intrinsics=intr))
     with pytest.raises(InputError, match="bag not found"):
         rosbag.extract_bag(tmp_path / "missing.bag", tmp_path / "o2")
+    garbage = tmp_path / "garbage.bag"
+    garbage.write_bytes(b"#ROSBAG V2.0\n" + b"\0" * 64)
+    with pytest.raises(InputError, match="garbage.bag: cannot open bag"):
+        rosbag.extract_bag(garbage, tmp_path / "o2")
+    truncated = tmp_path / "truncated.bag"
+    truncated.write_bytes(bag.read_bytes()[: bag.stat().st_size // 2])
+    with pytest.raises(InputError, match="truncated.bag: "):
+        rosbag.extract_bag(truncated, tmp_path / "o4", rosbag.BagOptions(intrinsics=intr))
     ts = _typestore("sqlite3")
     no_points = write_bag(tmp_path / "no_points", "sqlite3",
                           [("/img", "sensor_msgs/msg/Image", T0, _image(ts, T0, scene.image(0)))])

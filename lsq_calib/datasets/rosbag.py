@@ -159,7 +159,16 @@ class _Bag:
         return [c for c in self.reader.connections if c.topic == topic]
 
     def raw(self, topic: str) -> Iterator[tuple[Any, bytes]]:
-        for conn, _, raw in self.reader.messages(connections=self.connections(topic)):
+        """``(connection, raw bytes)`` of every message of ``topic``; a damaged bag is an
+        :class:`InputError` naming it and the topic."""
+        messages = self.reader.messages(connections=self.connections(topic))
+        while True:
+            try:
+                conn, _, raw = next(messages)
+            except StopIteration:
+                return
+            except Exception as exc:
+                raise InputError(self.path, f"{topic}: cannot read the bag ({exc.__class__.__name__}: {exc})") from None
             yield conn, raw
 
     def messages(self, topic: str) -> Iterator[Any]:
