@@ -803,6 +803,26 @@ def cache_key(bag: Path, options: BagOptions) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+def _extract_into_cache(bag: Path, folder: Path, options: BagOptions) -> dict[str, Any]:
+    """:func:`extract_bag` into a sibling of ``folder``, then renamed to it: a reader never sees
+    a half-written extraction, and of two processes extracting the same bag one wins."""
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+    try:
+        manifest = extract_bag(bag, staging, options, force=True)
+        if folder.exists() and not (folder / MANIFEST).is_file():
+            shutil.rmtree(folder, ignore_errors=True)  # left by an interrupted older version
+        try:
+            staging.rename(folder)
+        except OSError:  # another process renamed its extraction first: use that one
+            if not (folder / MANIFEST).is_file():
+                raise
+            manifest = json.loads((folder / MANIFEST).read_text())
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return manifest
+
+
 def load_rosbag(bag: str | Path, options: BagOptions = BagOptions(), frames: slice | str | None = None,
                 cache_dir: str | Path | None = None) -> Any:
     """Open a ROS bag as a :class:`~lsq_calib.datasets.base.Sequence` (module docstring).
@@ -825,8 +845,7 @@ def load_rosbag(bag: str | Path, options: BagOptions = BagOptions(), frames: sli
         manifest = json.loads(manifest_path.read_text())
         log.info("bag %s: reusing its extraction in %s", bag, folder)
     else:
-        folder.parent.mkdir(parents=True, exist_ok=True)
-        manifest = extract_bag(bag, folder, options, force=True)
+        manifest = _extract_into_cache(bag, folder, options)
     if any(manifest["dropped"].values()):
         log.warning("bag %s: %d frames; dropped %s", bag, manifest["frames"], describe_dropped(manifest))
     sequence = load_folder(folder)
