@@ -127,8 +127,10 @@ class ImageConfig:
     edges : the LiDAR depth edges of each frame's scan against the image's Canny edges.
     weight_edge : weight of the edge term relative to photo-consistency (a lambda, unitless).
     edge_loss_px : the robust loss threshold of the edge term, pixels of edge distance (at
-        every pyramid level, in that level's pixels). 0.4 px puts nearly every edge point in the
-        Huber loss's linear part: an L1 fit of the edge distance.
+        every pyramid level, in that level's pixels). It must lie above the distance field's
+        floor: smoothed, the field reads 0.73 px on a straight edge, so a threshold below that
+        (0.4 px, what ``robust.f_scale`` gave at weight 100) puts every point in the Huber loss's
+        linear part, where its curvature is 0 and the covariance gets no information from edges.
     edge_min_cells : the edge term is used only when the LiDAR depth edges in view lie in at
         least this many world cells (of ``covariance.cell_m``); otherwise it is switched off and
         the result records that decision.
@@ -144,7 +146,7 @@ class ImageConfig:
     min_views: int = 3
     edges: bool = True
     weight_edge: float = 100.0
-    edge_loss_px: float = 0.4
+    edge_loss_px: float = 1.5
     edge_min_cells: int = 10
     texture_max_density: float = 0.0
 

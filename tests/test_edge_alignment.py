@@ -263,3 +263,24 @@ def test_dense_texture_edges_are_removed_and_structure_edges_kept() -> None:
     texture, contour = np.s_[25:95, 15:85], np.s_[10:110, 115:125]
     assert edges[texture].mean() > 0.25 and kept[texture].mean() < 0.2 * edges[texture].mean()
     assert kept[contour].sum() == edges[contour].sum() >= 100  # both sides of the step, all rows
+
+
+@pytest.mark.parametrize("widen", [1.0, 2.0, 4.0])
+def test_a_point_on_its_edge_is_an_inlier_of_the_default_edge_loss(widen):
+    """The smoothed field does not reach 0 on an edge (0.73 px at the 1 px blur): the default loss
+    threshold lies above that floor at every pyramid level, so points on their edges are in the
+    Huber loss's quadratic part and give the covariance curvature (at 0.4 px none did)."""
+    from lsq_calib.calibrate import SIGMA_EDGE_PX
+    from lsq_calib.config import ImageConfig
+    from lsq_calib.features import distance_field
+    from lsq_calib.robust import curvature_weights
+
+    edges = np.zeros((128, 128), dtype=bool)
+    edges[:, 64] = True
+    floor = float(distance_field(edges, 10.0 * widen, smooth_sigma=widen)[64, 64])  # full-resolution px
+    assert 0.5 * widen < floor < widen
+    img = ImageConfig()
+    weight = np.sqrt(img.weight_edge) / (SIGMA_EDGE_PX * widen)  # as calibrate.level_terms whitens
+    f_scale = np.sqrt(img.weight_edge) * img.edge_loss_px / SIGMA_EDGE_PX
+    assert curvature_weights(np.array([weight * floor]), "huber", f_scale)[0] > 0
+    assert curvature_weights(np.array([weight * floor]), "huber", np.sqrt(img.weight_edge) * 0.4 / SIGMA_EDGE_PX)[0] == 0
