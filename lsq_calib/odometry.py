@@ -17,6 +17,7 @@ Conventions follow :mod:`lsq_calib.geometry`: ``T_world_lidar[t]`` maps LiDAR po
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -26,6 +27,7 @@ from collections import deque
 from collections.abc import Callable, Iterable, Sized
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -35,7 +37,7 @@ from .geometry import transform_points
 
 logger = logging.getLogger(__name__)
 
-CACHE_FORMAT = "lsq_calib.odometry/1"
+CACHE_FORMAT = "lsq_calib.odometry/2"  # 2: keyed by scan content, not names and sizes
 # Bump when the algorithm changes in a way that changes poses for the same config: old caches
 # then stop matching.
 ALGORITHM_VERSION = 1
@@ -435,15 +437,42 @@ class _LazyScans:
         return (self.sequence.scan(i) for i in range(len(self.sequence)))
 
 
+#: bytes hashed at each sampled place of a scan file by :func:`scan_fingerprint`
+FINGERPRINT_BLOCK = 64 * 1024
+#: places between the first and the last block that are sampled too (evenly spaced)
+FINGERPRINT_STRIDES = 8
+
+
+def scan_fingerprint(path: str | Path) -> list[Any]:
+    """What identifies a scan file's content for the odometry cache: its resolved path, size,
+    modification time (ns) and a BLAKE2b hash of sampled bytes (the first and last
+    :data:`FINGERPRINT_BLOCK` bytes and :data:`FINGERPRINT_STRIDES` blocks evenly between; the
+    whole file when it is smaller than that). A scan edited in place, or another dataset's scan
+    of the same name and size, gives another fingerprint."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "scan file not found")
+    stat = path.stat()
+    size = stat.st_size
+    digest = hashlib.blake2b(digest_size=16)
+    with path.open("rb") as fh:
+        if size <= FINGERPRINT_BLOCK * (FINGERPRINT_STRIDES + 2):
+            digest.update(fh.read())
+        else:
+            starts = np.linspace(0, size - FINGERPRINT_BLOCK, FINGERPRINT_STRIDES + 2).astype(np.int64)
+            for start in starts:
+                fh.seek(int(start))
+                digest.update(fh.read(FINGERPRINT_BLOCK))
+    return [str(path.resolve()), size, stat.st_mtime_ns, digest.hexdigest()]
+
+
 def odometry_cache_key(sequence: Sequence, config: OdometryConfig) -> str:
-    """The key a cache must carry to be reused: scan file names and sizes, config, version."""
-    scans = []
-    for path in sequence.scan_paths:
-        path = Path(path)
-        if not path.is_file():
-            raise InputError(path, "scan file not found")
-        scans.append([path.name, path.stat().st_size])
-    key = {"format": CACHE_FORMAT, "algorithm": ALGORITHM_VERSION, "config": asdict(config), "scans": scans}
+    """The key a cache must carry to be reused: each scan's content fingerprint
+    (:func:`scan_fingerprint`), the scan reader, the config and the algorithm's version."""
+    scans = [scan_fingerprint(path) for path in sequence.scan_paths]
+    reader = getattr(sequence.scan_reader, "__qualname__", repr(sequence.scan_reader))
+    key = {"format": CACHE_FORMAT, "algorithm": ALGORITHM_VERSION, "config": asdict(config), "reader": reader,
+           "scans": scans}
     return json.dumps(key, sort_keys=True)
 
 
@@ -455,8 +484,9 @@ def cached_lidar_poses(
 ) -> OdometryResult:
     """:func:`estimate_lidar_poses` on ``sequence``, reusing ``cache_path`` when it matches.
 
-    The cache matches when it was written for the same scan file names and sizes and the same
-    config (see :func:`odometry_cache_key`). A stale cache is recomputed and replaced; a file
+    The cache matches when it was written for the same scan files with the same content (path,
+    size, modification time and a sampled hash) and the same config (see
+    :func:`odometry_cache_key`). A stale cache is recomputed and replaced; a file
     at ``cache_path`` that is not an odometry cache is never overwritten.
 
     Raises

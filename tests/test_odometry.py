@@ -1,6 +1,7 @@
 """LiDAR odometry: synthetic recovery, real KITTI sanity, cache behaviour and failure modes."""
 from __future__ import annotations
 
+import os
 from dataclasses import replace
 from pathlib import Path
 
@@ -174,7 +175,7 @@ def test_kitti_sample_first_frames(kitti_sample: Path):
 # --------------------------------------------------------------------------- (c) cache
 def _write_sequence(tmp_path: Path, scans: list[np.ndarray]) -> Sequence:
     folder = tmp_path / "velodyne"
-    folder.mkdir()
+    folder.mkdir(parents=True)
     scan_paths = []
     for i, scan in enumerate(scans):
         path = folder / f"{i:06d}.bin"
@@ -222,6 +223,61 @@ def test_cache_reused_and_invalidated(tmp_path, synthetic_scans, monkeypatch):
     scans[2][:-10].astype(np.float32).tofile(seq.scan_paths[2])
     cached_lidar_poses(seq, cache, changed)
     assert len(calls) == 3
+
+
+def test_cache_is_keyed_by_scan_content_not_names_and_sizes(tmp_path, synthetic_scans, monkeypatch):
+    """Another dataset whose scans have the same names and sizes, or a scan edited in place (same
+    size, modification time put back), must not reuse the cached poses."""
+    scans, _ = synthetic_scans
+    calls = []
+    real = odometry.estimate_lidar_poses
+
+    def counting(*args, **kwargs):
+        calls.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(odometry, "estimate_lidar_poses", counting)
+    cache = tmp_path / "out" / "lidar_odometry.npz"
+    first = _write_sequence(tmp_path / "a", scans[:3])
+    cached_lidar_poses(first, cache)
+    other_scans = [scan.copy() for scan in scans[:3]]
+    other_scans[1][:, :3] += np.float32(0.5)  # same names and sizes, other content
+    other = _write_sequence(tmp_path / "b", other_scans)
+    cached_lidar_poses(other, cache)
+    assert len(calls) == 2, "a dataset with scans of the same names and sizes reused another's poses"
+
+    path = other.scan_paths[2]
+    stat = path.stat()
+    data = bytearray(path.read_bytes())
+    data[:4] = np.float32(123.0).tobytes()  # edited in place: same size, mtime put back
+    path.write_bytes(bytes(data))
+    os.utime(path, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+    assert path.stat().st_size == stat.st_size and path.stat().st_mtime_ns == stat.st_mtime_ns
+    cached_lidar_poses(other, cache)
+    assert len(calls) == 3, "a scan edited in place reused the poses of its old content"
+    cached_lidar_poses(other, cache)
+    assert len(calls) == 3, "an unchanged dataset must reuse its cache"
+
+
+def test_scan_fingerprint_samples_large_files(tmp_path):
+    """A large scan is hashed at its ends and at strides; the modification time catches an edit
+    between the sampled blocks."""
+    path = tmp_path / "big.bin"
+    block = odometry.FINGERPRINT_BLOCK
+    data = bytearray(np.random.default_rng(0).bytes(block * 40))
+    path.write_bytes(bytes(data))
+    stat = path.stat()
+    base = odometry.scan_fingerprint(path)
+    assert base == odometry.scan_fingerprint(path)
+    for offset in (0, len(data) - 1):  # in a sampled block, mtime put back
+        edited = bytearray(data)
+        edited[offset] ^= 0xFF
+        path.write_bytes(bytes(edited))
+        os.utime(path, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+        assert odometry.scan_fingerprint(path) != base
+    path.write_bytes(bytes(data))
+    os.utime(path, ns=(stat.st_atime_ns, stat.st_mtime_ns + 1_000_000))  # touched: another mtime
+    assert odometry.scan_fingerprint(path) != base
 
 
 def test_cache_never_overwrites_foreign_file(tmp_path, synthetic_scans):
