@@ -13,6 +13,29 @@ import numpy as np
 
 from .errors import InputError
 
+#: the largest skew ``|K[0, 1]|`` read as zero, relative to ``fx`` (a pinhole without skew is modelled)
+SKEW_TOLERANCE = 1e-6
+
+#: the number of distortion coefficients of the OpenCV model this camera has (k1, k2, p1, p2, k3)
+N_DISTORTION = 5
+
+
+def require_pinhole(K: np.ndarray, source: str | Path, what: str = "K") -> np.ndarray:
+    """``K`` (3, 3) when it is a pinhole without skew: ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]``;
+    else :class:`InputError` naming ``source`` (a file) and ``what`` (the matrix), saying what to do."""
+    K = np.asarray(K, dtype=float)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+        raise InputError(source, f"{what} must be 3x3 and finite")
+    if not np.allclose(K[2], [0.0, 0.0, 1.0], rtol=0.0, atol=1e-9):
+        raise InputError(source, f"the last row of {what} is {' '.join(f'{v:g}' for v in K[2])}, not 0 0 1: "
+                                 "not a pinhole intrinsic matrix (divide it by its K[2, 2] if it is a scaled one)")
+    if abs(K[1, 0]) > SKEW_TOLERANCE * abs(K[1, 1]):
+        raise InputError(source, f"{what}[1, 0] is {K[1, 0]:g}, not 0: not a pinhole intrinsic matrix")
+    if abs(K[0, 1]) > SKEW_TOLERANCE * abs(K[0, 0]):
+        raise InputError(source, f"{what} has skew {what}[0, 1] = {K[0, 1]:g}; the camera model has none: "
+                                 "resample the images to a camera without skew and give its K")
+    return K
+
 
 @dataclass(frozen=True)
 class Camera:
@@ -36,9 +59,14 @@ class Camera:
     # ----------------------------------------------------------------- construction
     @classmethod
     def from_K(cls, K: np.ndarray, width: int, height: int, distortion=None) -> Camera:
-        """From a 3x3 intrinsic matrix."""
+        """From a 3x3 intrinsic matrix (its skew, if any, is not modelled: readers of files check
+        it with :func:`require_pinhole`); ``distortion`` has at most 5 coefficients."""
         K = np.asarray(K, dtype=float)
-        d = [float(x) for x in (distortion if distortion is not None else np.zeros(5))] + [0.0] * 5
+        d = [float(x) for x in (distortion if distortion is not None else np.zeros(5))]
+        if len(d) > N_DISTORTION and any(x != 0.0 for x in d[N_DISTORTION:]):
+            raise ValueError(f"distortion has {len(d)} coefficients; the camera model has {N_DISTORTION} "
+                             "(k1, k2, p1, p2, k3)")
+        d += [0.0] * N_DISTORTION
         dist = (d[0], d[1], d[2], d[3], d[4])
         return cls(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(width), int(height), dist)
 
@@ -52,7 +80,8 @@ class Camera:
         """From a JSON or YAML intrinsics file.
 
         Keys: ``width``, ``height`` and either ``K`` (3x3, nested or flat) or ``fx, fy, cx, cy``;
-        optional ``distortion`` (``[k1, k2, p1, p2, k3]``, fewer are zero-padded).
+        optional ``distortion``, which must be zero (or absent): images with lens distortion must
+        be undistorted first. A ``K`` with skew or a last row other than ``0 0 1`` is refused.
         """
         path = Path(path)
         if not path.is_file():
@@ -78,11 +107,24 @@ class Camera:
             if "K" in data:
                 K = np.asarray(data["K"], dtype=float).reshape(3, 3)
             else:
-                K = np.array([[data["fx"], 0, data["cx"]], [0, data["fy"], data["cy"]], [0, 0, 1]], dtype=float)
-            dist = np.asarray(data.get("distortion", [0.0] * 5), dtype=float).ravel()
-            cam = cls.from_K(K, int(data["width"]), int(data["height"]), dist)
+                K = np.array([[data["fx"], data.get("skew", 0.0), data["cx"]], [0, data["fy"], data["cy"]],
+                              [0, 0, 1]], dtype=float)
+            dist = np.asarray(data.get("distortion", [0.0] * N_DISTORTION) or [], dtype=float).ravel()
+            width, height = data["width"], data["height"]
         except (ValueError, TypeError) as exc:
             raise InputError(path, f"bad intrinsics value ({exc})") from None
+        for name, value in (("width", width), ("height", height)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or value != int(value) or value <= 0:
+                raise InputError(path, f"{name} must be a positive whole number of pixels, got {value!r}")
+        require_pinhole(K, path)
+        if not np.all(np.isfinite(dist)):
+            raise InputError(path, "distortion has NaN or infinite values")
+        if np.any(dist != 0.0):
+            raise InputError(
+                path, f"distortion {dist.tolist()} is not supported: the calibration needs undistorted images; "
+                "undistort them first (e.g. cv2.undistort with these coefficients) and give the undistorted "
+                "camera's K with zero or no distortion")
+        cam = cls.from_K(K, int(width), int(height))
         cam.validate(path)
         return cam
 

@@ -94,8 +94,13 @@ def save_png(path: str | Path, rgb: np.ndarray) -> Path:
     rgb = np.asarray(rgb)
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
         raise ValueError(f"save_png needs an (H, W, 3) uint8 image, got {rgb.shape} {rgb.dtype}")
-    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
-        raise InputError(path, "cannot write PNG (folder not writable or bad file name)")
+    ok, encoded = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise InputError(path, "cannot encode PNG")
+    try:  # written by Python: cv2.imwrite mishandles some non-UTF-8 file names
+        path.write_bytes(encoded.tobytes())
+    except OSError as exc:
+        raise InputError(path, f"cannot write PNG ({exc.strerror or exc})") from None
     return path
 
 

@@ -110,6 +110,80 @@ def test_calib_field_wrong_size(tmp_path: Path) -> None:
         load_kitti_odometry(root, 0)
 
 
+@pytest.mark.parametrize("Tr, problem", [
+    ("2 0 0 0 0 3 0 0 0 0 5 0", "not a rotation"),
+    (" ".join(["0"] * 12), "singular"),
+    ("0 -1 0 0 0 0 -1 -0.08 -1 0 0 -0.27", "reflection"),
+])
+def test_calib_Tr_not_rigid_is_refused_at_read_time(tmp_path: Path, Tr: str, problem: str) -> None:
+    root = _kitti_tree(tmp_path, calib={**CALIB, "Tr": Tr})
+    with _expect(_seq_dir(root) / "calib.txt", "Tr is not a rigid transform", problem):
+        load_kitti_odometry(root, 0)
+
+
+def test_calib_Tr_as_kitti_stores_it_is_accepted(tmp_path: Path) -> None:
+    """KITTI's stored Tr is orthonormal only to about 1e-6: the rigidity check must not be stricter."""
+    kitti_tr = ("2.347736981471e-04 -9.999441545438e-01 -1.056347781105e-02 -2.796816941295e-03 "
+                "1.044940741659e-02 1.056535364138e-02 -9.998895741176e-01 -7.510879138296e-02 "
+                "9.999453885620e-01 1.243653783865e-04 1.045130299567e-02 -2.721327964059e-01")
+    root = _kitti_tree(tmp_path, calib={**CALIB, "Tr": kitti_tr})
+    assert load_kitti_odometry(root, 0).T_cam_lidar_gt is not None
+
+
+@pytest.mark.parametrize("P2, problem", [
+    ("7.215377e+02 3.0 6.095593e+02 4.485728e+01 0 7.215377e+02 1.728540e+02 0 0 0 1 0", "skew"),
+    ("7.215377e+02 0 6.095593e+02 4.485728e+01 0 7.215377e+02 1.728540e+02 0 0 0 2 0", "last row"),
+])
+def test_calib_P_that_is_not_a_plain_pinhole_is_refused(tmp_path: Path, P2: str, problem: str) -> None:
+    root = _kitti_tree(tmp_path, calib={**CALIB, "P2": P2})
+    with _expect(_seq_dir(root) / "calib.txt", "P2[:, :3]", problem):
+        load_kitti_odometry(root, 0)
+
+
+def test_calib_non_numeric_field_is_called_non_numeric(tmp_path: Path) -> None:
+    root = _kitti_tree(tmp_path, calib={**CALIB, "P2": "seven two one five"})
+    with _expect(_seq_dir(root) / "calib.txt", "field 'P2' is not numeric", "seven"):
+        load_kitti_odometry(root, 0)
+
+
+def test_binary_calib_is_refused_naming_the_file(tmp_path: Path) -> None:
+    root = _kitti_tree(tmp_path)
+    (_seq_dir(root) / "calib.txt").write_bytes(bytes(range(256)) * 4)
+    with _expect(_seq_dir(root) / "calib.txt", "binary"):
+        load_kitti_odometry(root, 0)
+
+
+def test_raw_velo_to_cam_not_rigid_is_refused(tmp_path: Path) -> None:
+    calib = tmp_path / "2011_09_26"
+    drive = calib / "2011_09_26_drive_0001_sync"
+    (drive / "image_02" / "data").mkdir(parents=True)
+    (calib / "calib_cam_to_cam.txt").write_text(
+        f"P_rect_02: {CALIB['P2']}\nR_rect_00: 1 0 0 0 1 0 0 0 1\n")
+    (calib / "calib_velo_to_cam.txt").write_text("R: 2 0 0 0 3 0 0 0 5\nT: 0 0 0\n")
+    with _expect(calib / "calib_velo_to_cam.txt", "not a rigid transform"):
+        load_kitti_raw(drive)
+
+
+def test_timestamps_not_increasing(tmp_path: Path) -> None:
+    root = _kitti_tree(tmp_path)
+    (_seq_dir(root) / "times.txt").write_text("0.0\n0.2\n0.1\n")
+    with _expect(_seq_dir(root) / "times.txt", "not increasing", "line 3"):
+        load_kitti_odometry(root, 0)
+
+
+@pytest.mark.parametrize("kind", ["folder", "dangling link"])
+def test_scan_replaced_by_a_folder_or_dangling_link_is_named(tmp_path: Path, kind: str) -> None:
+    root = _kitti_tree(tmp_path)
+    scan = _seq_dir(root) / "velodyne" / "000001.bin"
+    scan.unlink()
+    if kind == "folder":
+        scan.mkdir()
+    else:
+        scan.symlink_to(tmp_path / "nowhere.bin")
+    with _expect(scan, "folder" if kind == "folder" else "dangling link"):
+        load_kitti_odometry(root, 0)
+
+
 def test_bin_size_not_multiple_of_16(tmp_path: Path) -> None:
     root = _kitti_tree(tmp_path)
     scan = _seq_dir(root) / "velodyne" / "000001.bin"

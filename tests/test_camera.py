@@ -67,9 +67,10 @@ def test_scaled_keeps_pixel_centres_consistent():
 
 def test_from_file_json_and_yaml(tmp_path):
     j = tmp_path / "intr.json"
-    j.write_text(json.dumps({"fx": 400, "fy": 410, "cx": 320, "cy": 240, "width": 640, "height": 480, "distortion": [0.1, 0.01]}))
+    j.write_text(json.dumps({"fx": 400, "fy": 410, "cx": 320, "cy": 240, "width": 640, "height": 480,
+                             "distortion": [0, 0, 0, 0, 0]}))
     cam = Camera.from_file(j)
-    assert cam.fy == 410 and cam.distortion == (0.1, 0.01, 0.0, 0.0, 0.0)
+    assert cam.fy == 410 and not cam.has_distortion
     y = tmp_path / "intr.yaml"
     y.write_text("K: [[400, 0, 320], [0, 400, 240], [0, 0, 1]]\nwidth: 640\nheight: 480\n")
     assert Camera.from_file(y).cx == 320
@@ -92,3 +93,32 @@ def test_shipped_example_intrinsics_read():
     cam = Camera.from_file(path)
     assert (cam.width, cam.height, cam.fx, cam.cx) == (1242, 375, 721.5377, 609.5593)
     assert not cam.has_distortion
+
+
+@pytest.mark.parametrize("distortion", [[0.1, 0.01], [0, 0, 0, 0, 0, 0.2], [0, 0, 0, 0, 0, 0, 0, 1e-6]])
+def test_from_file_refuses_distortion_saying_what_to_do(tmp_path, distortion):
+    """Lens distortion is refused when the file is read (the calibration needs undistorted images),
+    and coefficients past the fifth are never dropped silently."""
+    path = tmp_path / "intr.yaml"
+    path.write_text(f"fx: 400\nfy: 400\ncx: 320\ncy: 240\nwidth: 640\nheight: 480\ndistortion: {distortion}\n")
+    with pytest.raises(InputError, match=r"intr\.yaml: distortion .* is not supported.*undistort"):
+        Camera.from_file(path)
+
+
+@pytest.mark.parametrize(("K", "problem"), [
+    ([[400, 3.5, 320], [0, 400, 240], [0, 0, 1]], "skew"),
+    ([[400, 0, 320], [0, 400, 240], [0, 0, 2]], "last row"),
+    ([[400, 0, 320], [0, 400, 240], [0.1, 0, 1]], "last row"),
+    ([[400, 0, 320], [5, 400, 240], [0, 0, 1]], "K[1, 0]"),
+])
+def test_from_file_refuses_a_K_that_is_not_a_plain_pinhole(tmp_path, K, problem):
+    path = tmp_path / "intr.yaml"
+    path.write_text(f"K: {K}\nwidth: 640\nheight: 480\n")
+    with pytest.raises(InputError, match="intr\\.yaml") as err:
+        Camera.from_file(path)
+    assert problem in str(err.value)
+
+
+def test_from_K_refuses_coefficients_past_the_fifth():
+    with pytest.raises(ValueError, match="coefficients"):
+        Camera.from_K(np.eye(3), 10, 10, [0, 0, 0, 0, 0, 0.1])

@@ -213,7 +213,7 @@ def test_read_transform_forms(tmp_path: Path, name: str, text: str) -> None:
     "name, text, problem",
     [
         ("T.txt", " ".join(["1"] * 15), "found 15"),
-        ("T.txt", "1 0 0 0 0 2 0 0 0 0 1 0 0 0 0 1", "not rigid"),
+        ("T.txt", "1 0 0 0 0 2 0 0 0 0 1 0 0 0 0 1", "not a rigid transform"),
         ("T.txt", "1 0 0 0 0 1 0 0 0 0 1 nan 0 0 0 1", "NaN"),
         ("T.txt", "1 0 0 x", "cannot parse"),
         ("T.yaml", "other: [1, 2]\n", "lacks the key 'T_cam_lidar'"),

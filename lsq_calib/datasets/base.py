@@ -28,6 +28,8 @@ def parse_frame_selection(text: str | None) -> slice:
         raise ConfigError(f"frame selection '{text}' must hold integers, like 0:40:2") from None
     if len(nums) == 1:  # a single number means "frames 0..n-1"
         return slice(0, nums[0])
+    if len(nums) == 3 and nums[2] is not None and nums[2] <= 0:
+        raise ConfigError(f"frame selection '{text}': the step must be a positive integer, got {nums[2]}")
     return slice(*nums)
 
 
@@ -120,6 +122,8 @@ class Sequence:
         """A sub-sequence (``slice`` or ``"start:stop:step"``); poses and ids follow."""
         if not isinstance(frames, slice):
             frames = parse_frame_selection(frames)
+        elif frames.step is not None and frames.step <= 0:
+            raise ConfigError(f"frame selection {frames}: the step must be a positive integer")
         idx = np.arange(len(self))[frames]
         if len(idx) == 0:
             raise InputError(Path(self.name), f"frame selection {frames} leaves no frames of {len(self)}")

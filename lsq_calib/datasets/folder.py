@@ -54,9 +54,8 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import InputError
-from ..geometry import is_rigid
 from .base import Sequence
-from .io import read_point_cloud, read_poses_txt
+from .io import read_point_cloud, read_poses_txt, read_text_file, require_rigid
 from .kitti import IMAGE_SUFFIXES, list_files, read_timestamps
 
 log = logging.getLogger(__name__)
@@ -102,7 +101,7 @@ def read_transform(path: str | Path, key: str = "T_cam_lidar") -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "transform file not found")
-    text = path.read_text()
+    text = read_text_file(path, "transform file")
     try:
         if path.suffix.lower() == ".txt":
             body = "\n".join(line.split("#", 1)[0] for line in text.splitlines())
@@ -126,9 +125,7 @@ def read_transform(path: str | Path, key: str = "T_cam_lidar") -> np.ndarray:
     T = values.reshape(4, 4)
     if not np.all(np.isfinite(T)):
         raise InputError(path, "transform has NaN or infinite values")
-    if not is_rigid(T, atol=1e-4):
-        raise InputError(path, "transform is not rigid (rotation not orthonormal with det +1, or last row not 0 0 0 1)")
-    return T
+    return require_rigid(T, path, "transform", atol=1e-4)
 
 
 def load_folder(path: str | Path, frames: slice | str | None = None) -> Sequence:

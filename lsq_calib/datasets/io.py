@@ -10,6 +10,56 @@ import numpy as np
 
 from ..errors import InputError
 
+#: tolerance of :func:`require_rigid` on ``R^T R - I`` and ``det R - 1``: KITTI's stored rotations
+#: are orthonormal only to about 1e-6, so this is loose; a scale, a shear or a reflection is far off
+RIGID_TOLERANCE = 1e-3
+
+
+def read_text_file(path: str | Path, what: str = "file") -> str:
+    """The text of ``path`` (UTF-8); :class:`InputError` naming the file when it is missing, a
+    folder, unreadable, binary or not UTF-8."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, f"{what} not found" + (" (it is a folder)" if path.is_dir() else ""))
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise InputError(path, f"cannot read {what} ({exc.strerror or exc})") from None
+    if b"\0" in data:
+        raise InputError(path, f"{what} is binary, not text")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(path, f"{what} is not UTF-8 text (byte {exc.start}: {data[exc.start:exc.start + 1]!r})") from None
+
+
+def rigid_problem(T: np.ndarray, atol: float = RIGID_TOLERANCE) -> str | None:
+    """Why the 4x4 ``T`` is not a rigid transform (``None`` when it is): its 3x3 part must be a
+    rotation (``R^T R = I`` within ``atol``, ``det R = +1``) and its last row ``0 0 0 1``."""
+    T = np.asarray(T, dtype=float)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        return "has NaN or infinite values" if T.shape == (4, 4) else f"has shape {T.shape}, not 4x4"
+    R = T[:3, :3]
+    det = float(np.linalg.det(R))
+    if det <= 0:
+        kind = "a reflection" if det < 0 else "singular"
+        return f"its 3x3 part has determinant {det:.3g}: {kind}, not a rotation"
+    deviation = float(np.abs(R.T @ R - np.eye(3)).max())
+    if deviation > atol or abs(det - 1.0) > atol:
+        return (f"its 3x3 part is not a rotation (R^T R deviates from I by {deviation:.3g}, det {det:.6g}; "
+                f"tolerance {atol:g}): a scale or shear?")
+    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=atol):
+        return f"its last row is {' '.join(f'{v:g}' for v in T[3])}, not 0 0 0 1"
+    return None
+
+
+def require_rigid(T: np.ndarray, path: str | Path, what: str, atol: float = RIGID_TOLERANCE) -> np.ndarray:
+    """``T`` (4, 4) as float when it is a rigid transform, else :class:`InputError` naming ``path`` and ``what``."""
+    problem = rigid_problem(T, atol)
+    if problem is not None:
+        raise InputError(path, f"{what} is not a rigid transform: {problem}")
+    return np.asarray(T, dtype=float)
+
 
 def _check_points(path: Path, pts: np.ndarray) -> np.ndarray:
     if pts.shape[0] == 0:
@@ -27,13 +77,40 @@ def read_velodyne_bin(path: str | Path) -> np.ndarray:
     is not a multiple of 16 bytes, an empty scan or non-finite coordinates.
     """
     path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "scan file not found")
+    check_regular_file(path, "scan file")
     size = path.stat().st_size
     if size % 16 != 0:
         raise InputError(path, f"size {size} bytes is not a multiple of 16 (float32 x, y, z, reflectance): truncated scan?")
     pts = np.fromfile(path, dtype=np.float32).reshape(-1, 4)
     return _check_points(path, pts)
+
+
+def check_regular_file(path: Path, what: str) -> None:
+    """:class:`InputError` unless ``path`` is a regular file (a folder, a dangling link or a
+    missing file is named as such)."""
+    if path.is_file():
+        return
+    if path.is_symlink() and not path.exists():
+        raise InputError(path, f"{what} is a dangling link (its target {path.readlink()} does not exist)")
+    if path.is_dir():
+        raise InputError(path, f"{what} is a folder, not a file")
+    if path.exists():
+        raise InputError(path, f"{what} is not a regular file")
+    raise InputError(path, f"{what} not found")
+
+
+def _point_cloud_header_problem(path: Path, suffix: str) -> str | None:
+    """Why ``path`` is not a PCD / PLY file by its header (``None`` when the header looks right)."""
+    with path.open("rb") as fh:
+        head = fh.read(4096)
+    if not head:
+        return "file is empty (0 bytes)"
+    if suffix == ".ply":
+        return None if head.startswith(b"ply") else "not a PLY file (it does not start with 'ply')"
+    lines = [ln.split(b" ", 1)[0].strip().upper() for ln in head.splitlines() if ln.strip() and not ln.startswith(b"#")]
+    if b"FIELDS" not in lines or not any(ln == b"DATA" for ln in lines):
+        return "not a PCD file (its header lacks the FIELDS and DATA lines)"
+    return None
 
 
 def read_point_cloud(path: str | Path) -> np.ndarray:
@@ -47,8 +124,10 @@ def read_point_cloud(path: str | Path) -> np.ndarray:
         return read_velodyne_bin(path)
     if suffix not in (".pcd", ".ply"):
         raise InputError(path, f"unsupported scan format '{suffix}' (use .bin, .pcd or .ply)")
-    if not path.is_file():
-        raise InputError(path, "scan file not found")
+    check_regular_file(path, "scan file")
+    problem = _point_cloud_header_problem(path, suffix)
+    if problem is not None:
+        raise InputError(path, problem)
     import open3d as o3d
 
     try:
@@ -56,7 +135,8 @@ def read_point_cloud(path: str | Path) -> np.ndarray:
     except Exception as exc:
         raise InputError(path, f"cannot read point cloud ({exc})") from None
     if "positions" not in pcd.point:
-        raise InputError(path, "scan is empty (0 points)")
+        raise InputError(path, f"no points could be read: an empty scan, or a {suffix[1:].upper()} body "
+                               "that does not match its header")
     xyz = pcd.point["positions"].numpy().astype(np.float32)
     intensity = np.zeros((len(xyz), 1), np.float32)
     for key in ("intensity", "intensities", "reflectance"):
@@ -74,11 +154,7 @@ def read_image(path: str | Path, expected_shape: tuple[int, int] | None = None) 
     import cv2
 
     path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "image file not found")
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise InputError(path, "cannot decode image (corrupt or not an image)")
+    img = decode_image(path)
     if img.dtype == np.uint16:
         img = (img / 257.0).round().astype(np.uint8)
     if img.ndim == 2:
@@ -93,13 +169,31 @@ def read_image(path: str | Path, expected_shape: tuple[int, int] | None = None) 
     return img
 
 
+def decode_image(path: Path) -> np.ndarray:
+    """The image at ``path`` as OpenCV decodes it (``IMREAD_UNCHANGED``): bytes read by Python,
+    decoded with ``cv2.imdecode`` (``cv2.imread`` crashes on some non-UTF-8 file names)."""
+    import cv2
+
+    check_regular_file(path, "image file")
+    try:
+        data = np.fromfile(path, dtype=np.uint8)
+    except OSError as exc:
+        raise InputError(path, f"cannot read image ({exc.strerror or exc})") from None
+    if data.size == 0:
+        raise InputError(path, "image file is empty (0 bytes)")
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    if img is None or img.size == 0:
+        raise InputError(path, "cannot decode image (corrupt or not an image)")
+    return img
+
+
 def read_key_value_file(path: str | Path) -> dict[str, np.ndarray]:
-    """Read a KITTI-style ``key: v1 v2 ...`` text file into float arrays (non-numeric lines skipped)."""
+    """Read a KITTI-style ``key: v1 v2 ...`` text file into float arrays (non-numeric lines skipped;
+    :func:`require_matrix` tells a non-numeric field from a missing one)."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "calibration file not found")
+    text = read_text_file(path, "calibration file")
     out: dict[str, np.ndarray] = {}
-    for line in path.read_text().splitlines():
+    for line in text.splitlines():
         if ":" not in line:
             continue
         key, _, value = line.partition(":")
@@ -113,6 +207,9 @@ def read_key_value_file(path: str | Path) -> dict[str, np.ndarray]:
 def require_matrix(values: dict[str, np.ndarray], key: str, shape: tuple[int, ...], path: str | Path) -> np.ndarray:
     """``values[key]`` reshaped to ``shape``; :class:`InputError` when missing, wrongly sized or not finite."""
     if key not in values:
+        raw = _raw_field(Path(path), key)
+        if raw is not None:
+            raise InputError(path, f"field '{key}' is not numeric: '{raw[:40]}'")
         raise InputError(path, f"lacks the field '{key}'")
     arr = values[key]
     if arr.size != int(np.prod(shape)):
@@ -122,10 +219,27 @@ def require_matrix(values: dict[str, np.ndarray], key: str, shape: tuple[int, ..
     return arr.reshape(shape)
 
 
+def _raw_field(path: Path, key: str) -> str | None:
+    """The text after ``key:`` in a key-value file, or ``None`` when no line has the key."""
+    try:
+        text = read_text_file(path, "calibration file")
+    except InputError:
+        return None
+    for line in text.splitlines():
+        name, colon, value = line.partition(":")
+        if colon and name.strip() == key:
+            return value.strip()
+    return None
+
+
 def read_pose_rows(path: Path, n_numbers: int, layout: str) -> np.ndarray:
     """(N, n_numbers) finite rows of a text pose file, or :class:`InputError` naming the file."""
+    text = read_text_file(path, "pose file")
+    lines = [ln for ln in text.splitlines() if ln.split("#", 1)[0].strip()]
+    if not lines:
+        raise InputError(path, "pose file is empty (no pose lines)")
     try:
-        rows = np.loadtxt(path, dtype=float, ndmin=2)
+        rows = np.loadtxt(lines, dtype=float, ndmin=2)
     except ValueError as exc:
         raise InputError(path, f"cannot parse poses ({exc})") from None
     if rows.shape[1] != n_numbers:

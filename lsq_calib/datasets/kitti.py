@@ -37,10 +37,19 @@ from pathlib import Path
 
 import numpy as np
 
-from ..camera import Camera
+from ..camera import Camera, require_pinhole
 from ..errors import ConfigError, InputError
 from .base import VELODYNE_KITTI, Sequence
-from .io import read_key_value_file, read_poses_txt, read_velodyne_bin, require_matrix
+from .io import (
+    check_regular_file,
+    decode_image,
+    read_key_value_file,
+    read_poses_txt,
+    read_text_file,
+    read_velodyne_bin,
+    require_matrix,
+    require_rigid,
+)
 
 log = logging.getLogger(__name__)
 
@@ -97,27 +106,36 @@ def image_size(path: Path) -> tuple[int, int]:
 
     Raises :class:`InputError` when the file is missing or cannot be decoded.
     """
-    if not path.is_file():
-        raise InputError(path, "image file not found")
+    size = png_size(path)
+    if size is not None:
+        return size
+    img = decode_image(path)  # not a PNG (or an odd one): decode it once
+    return int(img.shape[1]), int(img.shape[0])
+
+
+def png_size(path: Path) -> tuple[int, int] | None:
+    """``(width, height)`` from a PNG header, ``None`` when ``path`` is not a PNG; :class:`InputError`
+    when it is not a readable file."""
+    check_regular_file(path, "image file")
     with path.open("rb") as fh:
         head = fh.read(24)
     if len(head) == 24 and head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
         width, height = struct.unpack(">II", head[16:24])
         if width > 0 and height > 0:
             return int(width), int(height)
-    import cv2  # not a PNG (or an odd one): decode it once
-
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise InputError(path, "cannot decode image (corrupt or not an image)")
-    return int(img.shape[1]), int(img.shape[0])
+    return None
 
 
 def list_files(folder: Path, suffixes: tuple[str, ...], what: str) -> list[Path]:
-    """Sorted files of ``folder`` with one of ``suffixes``; :class:`InputError` when none or no folder."""
+    """Sorted files of ``folder`` with one of ``suffixes``; :class:`InputError` when none or no
+    folder, or when an entry with such a suffix is a folder or a dangling link (it would only
+    show as a count mismatch)."""
     if not folder.is_dir():
         raise InputError(folder, f"{what} folder not found")
-    files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in suffixes)
+    entries = sorted(p for p in folder.iterdir() if p.suffix.lower() in suffixes)
+    for entry in entries:
+        check_regular_file(entry, f"{what} file")
+    files = entries
     if not files:
         raise InputError(folder, f"no {what} files ({', '.join(suffixes)}) in this folder")
     return files
@@ -128,8 +146,11 @@ def read_timestamps(path: Path, n_frames: int, default_step: float = 0.1) -> np.
     if not path.is_file():
         log.info("%s not found: using %.3f s steps as timestamps", path, default_step)
         return np.arange(n_frames, dtype=float) * default_step
+    lines = [ln for ln in read_text_file(path, "timestamp file").splitlines() if ln.split("#", 1)[0].strip()]
+    if not lines:
+        raise InputError(path, "timestamp file is empty")
     try:
-        times = np.loadtxt(path, dtype=float, ndmin=1)
+        times = np.loadtxt(lines, dtype=float, ndmin=1)
     except ValueError as exc:
         raise InputError(path, f"cannot parse timestamps ({exc})") from None
     if times.ndim != 1:
@@ -138,6 +159,16 @@ def read_timestamps(path: Path, n_frames: int, default_step: float = 0.1) -> np.
         raise InputError(path, f"{len(times)} timestamps but {n_frames} frames: counts differ")
     if not np.all(np.isfinite(times)):
         raise InputError(path, "timestamps contain NaN or infinite values")
+    return require_increasing(times, path)
+
+
+def require_increasing(times: np.ndarray, path: Path) -> np.ndarray:
+    """``times`` when strictly increasing, else :class:`InputError` naming the first line that is not."""
+    steps = np.diff(np.asarray(times, dtype=float))
+    if np.any(steps <= 0):
+        k = int(np.flatnonzero(steps <= 0)[0])
+        raise InputError(path, f"timestamps are not increasing: line {k + 2} ({times[k + 1]!r}) is not after "
+                               f"line {k + 1} ({times[k]!r})")
     return times
 
 
@@ -214,9 +245,11 @@ def load_kitti_odometry(
     P = require_matrix(calib, f"P{cam_idx}", (3, 4), calib_path)
     Tr = np.eye(4)
     Tr[:3, :4] = require_matrix(calib, "Tr", (3, 4), calib_path)
+    require_rigid(Tr, calib_path, "Tr")
     K = P[:, :3]
     if abs(np.linalg.det(K)) < 1e-12:
         raise InputError(calib_path, f"P{cam_idx}[:, :3] is singular: not a projection matrix")
+    require_pinhole(K, calib_path, f"P{cam_idx}[:, :3]")
     T_cam_rect0 = np.eye(4)
     T_cam_rect0[:3, 3] = np.linalg.solve(K, P[:, 3])
     T_cam_lidar_gt = T_cam_rect0 @ Tr

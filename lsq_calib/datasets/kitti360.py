@@ -45,11 +45,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..camera import Camera
+from ..camera import Camera, require_pinhole
 from ..errors import ConfigError, InputError
 from ..geometry import is_rigid
 from .base import VELODYNE_KITTI, Sequence
-from .io import read_key_value_file, read_pose_rows, read_velodyne_bin, require_matrix
+from .io import read_key_value_file, read_pose_rows, read_text_file, read_velodyne_bin, require_matrix
 from .kitti import IMAGE_SUFFIXES, anchor_first, image_size, list_files
 from .kitti_raw import read_raw_timestamps
 
@@ -128,12 +128,7 @@ def _fields(path: Path) -> dict[str, np.ndarray]:
 
 
 def _require(values: dict[str, np.ndarray], key: str, shape: tuple[int, ...], path: Path) -> np.ndarray:
-    """:func:`~lsq_calib.datasets.io.require_matrix`, telling a non-numeric field from a missing one."""
-    if key not in values:
-        for line in path.read_text().splitlines():
-            name, colon, value = line.partition(":")
-            if colon and name.strip() == key:
-                raise InputError(path, f"field '{key}' is not numeric: '{value.strip()[:40]}'")
+    """:func:`~lsq_calib.datasets.io.require_matrix` (which tells a non-numeric field from a missing one)."""
     return require_matrix(values, key, shape, path)
 
 
@@ -156,7 +151,7 @@ def read_T_velo_cam00(path: Path) -> np.ndarray:
     """``T_velo_cam00`` (4, 4) from ``calib_cam_to_velo.txt`` (12 numbers, 3x4 row-major, no key)."""
     if not path.is_file():
         raise InputError(path, f"calibration file not found; {_LAYOUT_HINT}")
-    words = path.read_text().split()
+    words = read_text_file(path, "calibration file").split()
     try:
         flat = np.array([float(w) for w in words], dtype=float)
     except ValueError as exc:
@@ -183,6 +178,7 @@ def kitti360_calibration(calib_dir: Path, cam_idx: int) -> tuple[np.ndarray, np.
     K = P[:, :3]
     if abs(np.linalg.det(K)) < 1e-12:
         raise InputError(persp_path, f"P_rect_0{cam_idx}[:, :3] is singular: not a projection matrix")
+    require_pinhole(K, persp_path, f"P_rect_0{cam_idx}[:, :3]")
     T_cam_rect0 = np.eye(4)
     T_cam_rect0[:3, 3] = np.linalg.solve(K, P[:, 3])
     # A general inverse (not se3_inverse) keeps the file's numbers exactly as the devkit uses them.
@@ -224,7 +220,7 @@ def read_kitti360_timestamps(path: Path, frame_ids: np.ndarray, n_files: int, fi
     if not path.is_file():
         log.info("%s not found: using 0.1 s per frame number as timestamps", path)
         return (frame_ids - frame_ids[0]) * 0.1
-    n_lines = len([ln for ln in path.read_text().splitlines() if ln.strip()])
+    n_lines = len([ln for ln in read_text_file(path, "timestamp file").splitlines() if ln.strip()])
     stamps = read_raw_timestamps(path, n_lines)
     if n_lines > int(frame_ids.max()):
         return stamps[frame_ids]

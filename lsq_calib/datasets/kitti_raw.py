@@ -38,12 +38,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..camera import Camera
+from ..camera import Camera, require_pinhole
 from ..errors import InputError
 from ..geometry import se3_from_rt, se3_inverse
 from .base import VELODYNE_KITTI, Sequence
-from .io import read_key_value_file, read_velodyne_bin, require_matrix
-from .kitti import IMAGE_SUFFIXES, anchor_first, camera_index, check_stems, image_size, list_files
+from .io import read_key_value_file, read_text_file, read_velodyne_bin, require_matrix, require_rigid
+from .kitti import IMAGE_SUFFIXES, anchor_first, camera_index, check_stems, image_size, list_files, require_increasing
 
 log = logging.getLogger(__name__)
 
@@ -80,15 +80,18 @@ def raw_T_cam_velo(calib_dir: Path, cam_idx: int) -> tuple[np.ndarray, np.ndarra
     P = require_matrix(c2c, f"P_rect_0{cam_idx}", (3, 4), c2c_path)
     R_rect = np.eye(4)
     R_rect[:3, :3] = require_matrix(c2c, "R_rect_00", (3, 3), c2c_path)
+    require_rigid(R_rect, c2c_path, "R_rect_00")
     size = None
     if f"S_rect_0{cam_idx}" in c2c:
         w, h = require_matrix(c2c, f"S_rect_0{cam_idx}", (2,), c2c_path)
         size = (int(round(w)), int(round(h)))
     v2c = read_key_value_file(v2c_path)
     T_cam0_velo = se3_from_rt(require_matrix(v2c, "R", (3, 3), v2c_path), require_matrix(v2c, "T", (3,), v2c_path))
+    require_rigid(T_cam0_velo, v2c_path, "R, T (velodyne to cam0)")
     K = P[:, :3]
     if abs(np.linalg.det(K)) < 1e-12:
         raise InputError(c2c_path, f"P_rect_0{cam_idx}[:, :3] is singular: not a projection matrix")
+    require_pinhole(K, c2c_path, f"P_rect_0{cam_idx}[:, :3]")
     T_cam_rect0 = np.eye(4)
     T_cam_rect0[:3, 3] = np.linalg.solve(K, P[:, 3])
     return P, T_cam_rect0 @ R_rect @ T_cam0_velo, size
@@ -99,14 +102,15 @@ def read_raw_timestamps(path: Path, n_frames: int) -> np.ndarray:
     if not path.is_file():
         log.info("%s not found: using 0.1 s steps as timestamps", path)
         return np.arange(n_frames, dtype=float) * 0.1
-    lines = [ln.strip() for ln in path.read_text().splitlines() if ln.strip()]
+    lines = [ln.strip() for ln in read_text_file(path, "timestamp file").splitlines() if ln.strip()]
     if len(lines) != n_frames:
         raise InputError(path, f"{len(lines)} timestamps but {n_frames} frames: counts differ")
     try:
         stamps = np.array([np.datetime64(ln.replace(" ", "T"), "ns") for ln in lines])
     except ValueError as exc:
         raise InputError(path, f"cannot parse timestamp ({exc}); expected 'YYYY-MM-DD HH:MM:SS.fffffffff'") from None
-    return (stamps - stamps[0]).astype("timedelta64[ns]").astype(np.int64) * 1e-9
+    seconds = (stamps - stamps[0]).astype("timedelta64[ns]").astype(np.int64) * 1e-9
+    return require_increasing(seconds, path)
 
 
 def rotation_rpy(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
@@ -151,7 +155,7 @@ def read_oxts(folder: Path, n_frames: int) -> np.ndarray:
     rows = np.empty((n_frames, 6))
     for i, path in enumerate(files):
         try:
-            values = np.array(path.read_text().split()[:6], dtype=float)
+            values = np.array(read_text_file(path, "oxts file").split()[:6], dtype=float)
         except ValueError as exc:
             raise InputError(path, f"cannot parse oxts values ({exc})") from None
         if values.size != 6 or not np.all(np.isfinite(values)):
@@ -218,6 +222,7 @@ def load_kitti_raw(
         else:
             imu = read_key_value_file(imu_path)
             T_velo_imu = se3_from_rt(require_matrix(imu, "R", (3, 3), imu_path), require_matrix(imu, "T", (3,), imu_path))
+            require_rigid(T_velo_imu, imu_path, "R, T (IMU to velodyne)")
             T_world_imu = oxts_to_T_world_imu(read_oxts(oxts_dir, n))
             # Move to the first IMU frame while the rotations are still exactly orthonormal: the
             # Mercator coordinates are ~1e6 m and a general inverse would lose ~1e-10 m there.
