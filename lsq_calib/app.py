@@ -149,7 +149,28 @@ def open_sequence(kind: str, *, synthetic: SyntheticConfig | None = None, root: 
                           "the evaluation measures errors against one")
     if len(sequence) < 2:
         raise ConfigError(f"{label}: calibration needs at least 2 frames, the selection has {len(sequence)}")
+    check_input_files(sequence)
     return sequence
+
+
+def check_input_files(sequence: Sequence) -> None:
+    """Every selected frame's scan read and checked, and its image's size (from a PNG header, else
+    by decoding it) compared with the camera, so that a bad file stops a command before odometry runs or a
+    result folder is made. Raises :class:`InputError` naming the file (a scan's reader's own
+    checks: truncated, empty, NaN, unreadable; an image that is not a regular file or has another size)."""
+    from .datasets.io import decode_image
+    from .datasets.kitti import png_size
+
+    width, height = sequence.camera.width, sequence.camera.height
+    for i in range(len(sequence)):
+        sequence.scan(i)
+        image_path = Path(sequence.image_paths[i])
+        size = png_size(image_path)
+        if size is None:  # not a PNG: decoded once, to be sure it is an image
+            image = decode_image(image_path)
+            size = (int(image.shape[1]), int(image.shape[0]))
+        if size != (width, height):
+            raise InputError(image_path, f"image is {size[0]}x{size[1]} but the camera expects {width}x{height}")
 
 
 def with_odometry_poses(sequence: Sequence, cache: Path, config: OdometryConfig,
@@ -173,12 +194,29 @@ def prepare_out_dir(out: Path | None, prefix: str, force: bool) -> Path:
     if out is None:
         out = Path("outputs") / f"{prefix}-{datetime.now():%Y%m%d-%H%M%S}"
     out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise InputError(out, "result path exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not force:
-        raise InputError(out, "result folder exists and is not empty; choose another --out or pass --force")
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        if out.exists() and not out.is_dir():
+            raise InputError(out, "result path exists and is not a folder")
+        if out.is_dir() and any(out.iterdir()) and not force:
+            raise InputError(out, "result folder exists and is not empty; choose another --out or pass --force")
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".lsq_calib_write_test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise InputError(out, f"cannot create or write the result folder: {_os_problem(exc, out)}") from None
     return out
+
+
+def _os_problem(exc: OSError, named: Path) -> str:
+    """An OSError's reason, with the path it concerns when that is not the one already named."""
+    where = f" ({exc.filename})" if exc.filename is not None and str(exc.filename) != str(named) else ""
+    return f"{exc.strerror or exc}{where}"
+
+
+def os_error_message(exc: OSError) -> str:
+    """The one-line message of an OSError that reached a command line: ``"<path>: <reason>"``."""
+    return f"{exc.filename}: {exc.strerror or exc}" if exc.filename is not None else str(exc)
 
 
 def write_json(path: Path, data: Any) -> Path:

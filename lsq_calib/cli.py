@@ -192,6 +192,12 @@ def _main(args: argparse.Namespace, show_progress: bool) -> int:
     except LsqCalibError as exc:
         print(f"lsq-calib: error: {exc}", file=sys.stderr)
         return exc.exit_code
+    except OSError as exc:  # a file system refusal the checks could not foresee (a full disk, ...)
+        from .app import os_error_message
+        from .errors import InputError
+
+        print(f"lsq-calib: error: {os_error_message(exc)}", file=sys.stderr)
+        return InputError.exit_code
     except KeyboardInterrupt:
         print("lsq-calib: interrupted", file=sys.stderr)
         return 130

@@ -8,7 +8,6 @@ import numpy as np
 
 from .datasets.base import Sequence
 from .errors import ConfigError, InputError
-from .geometry import is_rigid
 from .metrics import axis_aligned_extrinsic, perturb_extrinsic
 from .verdict import DEFAULT_START_UNCERTAINTY, StartUncertainty
 
@@ -24,10 +23,12 @@ INIT_HELP = (
 def read_transform_file(path: str | Path) -> np.ndarray:
     """A 4x4 rigid transform from JSON/YAML (nested list, 16 numbers, or a mapping with key
     ``T_cam_lidar``) or plain text (16 or 12 numbers, row-major)."""
+    from .datasets.io import read_text_file
+
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "extrinsic file not found")
-    text = path.read_text()
+    text = read_text_file(path, "extrinsic file")
     try:
         if path.suffix.lower() in (".json",):
             data = json.loads(text)
@@ -51,10 +52,9 @@ def read_transform_file(path: str | Path) -> np.ndarray:
         arr = np.r_[arr, 0.0, 0.0, 0.0, 1.0]
     if arr.size != 16:
         raise InputError(path, f"extrinsic must be 16 (or 12) numbers, found {arr.size}")
-    T = arr.reshape(4, 4)
-    if not is_rigid(T, atol=1e-4):
-        raise InputError(path, "extrinsic is not a rigid transform (rotation not orthonormal or last row not 0 0 0 1)")
-    return T
+    from .datasets.io import require_rigid
+
+    return require_rigid(arr.reshape(4, 4), path, "extrinsic", atol=1e-4)
 
 
 def start_uncertainty(init: str, stated: str | None = None) -> StartUncertainty:
@@ -67,7 +67,7 @@ def start_uncertainty(init: str, stated: str | None = None) -> StartUncertainty:
         return StartUncertainty(deg, metres)
     spec = (init or "auto").strip()
     if spec.startswith("perturb:"):
-        deg, metres = _pair(spec.split(":", 1)[1], f"--init '{spec}'", "perturb:DEG,M, e.g. perturb:2,0.2")
+        deg, metres = _perturbation(spec)
         # a start of exactly 0 deg or 0 m is still allowed its own estimate's error
         return StartUncertainty(max(deg, 0.1), max(metres, 0.01))
     if spec == "gt":
@@ -91,6 +91,16 @@ def _pair(text: str, option: str, expected: str) -> tuple[float, float]:
     return deg, metres
 
 
+def _perturbation(spec: str) -> tuple[float, float]:
+    """DEG and M of ``perturb:DEG,M`` (a rotation of at most 180 deg), else :class:`ConfigError`."""
+    deg, metres = _pair(spec.split(":", 1)[1] if ":" in spec else "", f"--init '{spec}'",
+                        "perturb:DEG,M, e.g. perturb:2,0.2")
+    if deg > 180.0:
+        raise ConfigError(f"--init '{spec}': a rotation of {deg:g} deg is more than 180 deg; "
+                          f"give the angle in degrees, 0 to 180")
+    return deg, metres
+
+
 def resolve_initial_extrinsic(spec: str, sequence: Sequence, seed: int) -> tuple[np.ndarray, str]:
     """The initial ``T_cam_lidar`` (4, 4) for ``--init`` and a description of where it came from."""
     spec = (spec or "auto").strip()
@@ -105,8 +115,7 @@ def resolve_initial_extrinsic(spec: str, sequence: Sequence, seed: int) -> tuple
             raise ConfigError(f"--init {spec} needs a ground-truth extrinsic, and {sequence.name} has none")
         if spec == "gt":
             return np.asarray(sequence.T_cam_lidar_gt, float), "ground truth"
-        deg, metres = _pair(spec.split(":", 1)[1] if ":" in spec else "", f"--init '{spec}'",
-                            "perturb:DEG,M, e.g. perturb:2,0.2")
+        deg, metres = _perturbation(spec)
         T0 = perturb_extrinsic(sequence.T_cam_lidar_gt, deg, metres, np.random.default_rng(seed))
         return T0, f"ground truth perturbed by {deg:g} deg / {metres:g} m (seed {seed})"
     path = Path(spec)

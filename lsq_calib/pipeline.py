@@ -297,7 +297,8 @@ def run(config: RunConfig, show_progress: bool = False) -> RunSummary:
 
     Raises
     ------
-    InputError, ConfigError : bad data or options (before anything but the folder is written).
+    InputError, ConfigError : bad data or options, before the result folder is made (the data's
+        files, the start and the folder are checked first; odometry and calibration come after).
     DegenerateError, DivergedError : from :func:`~lsq_calib.calibrate.calibrate`; ``run.json``
         then records the error.
     """
@@ -305,6 +306,9 @@ def run(config: RunConfig, show_progress: bool = False) -> RunSummary:
     t0 = time.perf_counter()
     sequence = open_sequence(config.dataset, synthetic=config.synthetic, root=config.root, seq=config.seq,
                              path=config.path, camera=config.camera, frames=config.frames, drive=config.drive)
+    # the start is chosen (and a bad --init refused) before the result folder and the odometry
+    T_init, init_source = resolve_initial_extrinsic(config.init, sequence, config.seed)
+    start = start_uncertainty(config.init, config.init_uncertainty)
     out_dir = prepare_out_dir(config.out, config.dataset, config.force)
     timings["load"] = time.perf_counter() - t0
     log.info("dataset %s: %d frames, camera %dx%d", sequence.name, len(sequence), sequence.camera.width, sequence.camera.height)
@@ -315,8 +319,6 @@ def run(config: RunConfig, show_progress: bool = False) -> RunSummary:
         sequence, odometry_diag = _odometry_poses(sequence, out_dir, config, show_progress)
         timings["odometry"] = time.perf_counter() - t
 
-    T_init, init_source = resolve_initial_extrinsic(config.init, sequence, config.seed)
-    start = start_uncertainty(config.init, config.init_uncertainty)
     error_init = None
     if sequence.T_cam_lidar_gt is not None:
         error_init = calibration_error(T_init, sequence.T_cam_lidar_gt).as_dict()
