@@ -327,7 +327,13 @@ def test_translation_parallel_to_a_plane_is_flagged_on_a_drive_without_rotation(
     # (a translation along the normal is only weakly geometric over this 0.8 m baseline: 5e-4)
     support = geometric_support(H_image, H_geometric, np.linalg.inv(H_image), min_fraction=1e-4)
     assert support.unobserved == (0, 1), support.fractions
-    assert support.fractions[1] < 1e-8 and support.fractions[2] > 1e-4
+    # The two slide directions carry no geometric information in exact arithmetic: their fractions
+    # are rounding, which moves with numpy / scipy versions (2.8e-11 here, 9.1e-8 elsewhere). So the
+    # bound is relative to the problem: within single-precision rounding of H_geometric over the
+    # smallest eigenvalue of H_image, and three orders below the weakest observed direction.
+    noise = np.finfo(np.float32).eps * np.linalg.norm(H_geometric, 2) / np.linalg.eigvalsh(H_image).min()
+    assert support.fractions[2] > 1e-4
+    assert support.fractions[1] < min(noise, 1e-3 * support.fractions[2]), (support.fractions, noise)
     flagged = support.directions[:, :2]
     assert np.abs(flagged[2:]).max() < 1e-3  # rho_x and rho_y only: the plane's own directions
     assert len(support.warnings) == 2 and all("poorly constrained direction" in line for line in support.warnings)
