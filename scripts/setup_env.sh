@@ -27,9 +27,13 @@ if [ ! -x .venv/bin/python ]; then
     "$PY" -m venv .venv
 fi
 stamp=.venv/.lsq_calib_installed
-if [ ! -f "$stamp" ] || [ setup.cfg -nt "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
+# constraints.txt pins the exact versions the suite passed with (scripts/refresh_constraints.sh)
+constraints=()
+[ -f constraints.txt ] && constraints=(-c constraints.txt)
+if [ ! -f "$stamp" ] || [ setup.cfg -nt "$stamp" ] || [ pyproject.toml -nt "$stamp" ] \
+        || { [ -f constraints.txt ] && [ constraints.txt -nt "$stamp" ]; }; then
     echo "[setup] installing lsq_calib and its dependencies into .venv" >&2
     .venv/bin/python -m pip install -q --upgrade pip >/dev/null
-    .venv/bin/python -m pip install -q -e ".[test]"
+    .venv/bin/python -m pip install -q "${constraints[@]}" -e ".[test]"
     touch "$stamp"
 fi
