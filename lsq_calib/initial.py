@@ -26,8 +26,6 @@ def read_transform_file(path: str | Path) -> np.ndarray:
     from .datasets.io import read_text_file
 
     path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "extrinsic file not found")
     text = read_text_file(path, "extrinsic file")
     try:
         if path.suffix.lower() in (".json",):
@@ -64,6 +62,9 @@ def start_uncertainty(init: str, stated: str | None = None) -> StartUncertainty:
     :data:`lsq_calib.verdict.DEFAULT_START_UNCERTAINTY`."""
     if stated is not None:
         deg, metres = _pair(stated, "--init-uncertainty", "DEG,M, e.g. 5,0.5")
+        if deg > 180.0:
+            raise ConfigError(f"--init-uncertainty '{stated}': {deg:g} deg is more than 180 deg; "
+                              "give the angle in degrees, 0 to 180")
         return StartUncertainty(deg, metres)
     spec = (init or "auto").strip()
     if spec.startswith("perturb:"):

@@ -470,7 +470,7 @@ def odometry_cache_key(sequence: Sequence, config: OdometryConfig) -> str:
     """The key a cache must carry to be reused: each scan's content fingerprint
     (:func:`scan_fingerprint`), the scan reader, the config and the algorithm's version."""
     scans = [scan_fingerprint(path) for path in sequence.scan_paths]
-    reader = getattr(sequence.scan_reader, "__qualname__", repr(sequence.scan_reader))
+    reader = getattr(sequence.scan_reader, "__qualname__", type(sequence.scan_reader).__qualname__)
     key = {"format": CACHE_FORMAT, "algorithm": ALGORITHM_VERSION, "config": asdict(config), "reader": reader,
            "scans": scans}
     return json.dumps(key, sort_keys=True)

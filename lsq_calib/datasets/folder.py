@@ -17,12 +17,14 @@ Format
       extrinsic_gt.yaml       optional: known ground truth T_cam_lidar (same forms)
 
 Frames are paired by **sorted file name**: the k-th image with the k-th scan (names need not
-match), and the two counts must agree. Images must be undistorted or come with their
-distortion in the intrinsics; every image must have the size given in the intrinsics.
+match), and the two counts must agree. Images must be undistorted (the calibration models a
+pinhole without distortion or skew); every image must have the size given in the intrinsics.
 
 ``intrinsics.*`` (read by :meth:`lsq_calib.camera.Camera.from_file`) is a mapping with
-``width``, ``height`` (pixels) and either ``K`` (3x3, nested or 9 numbers) or ``fx, fy, cx, cy``;
-optional ``distortion: [k1, k2, p1, p2, k3]`` (OpenCV order, fewer are zero-padded)::
+``width``, ``height`` (pixels) and either ``K`` (3x3, nested or 9 numbers; no skew, last row
+``0 0 1``) or ``fx, fy, cx, cy``. A ``distortion`` entry is accepted only when all its
+coefficients are zero: for a lens with distortion, undistort the images first (e.g.
+``cv2.undistort``) and give the undistorted camera's intrinsics, else the file is refused::
 
     width: 1242
     height: 375
@@ -40,7 +42,7 @@ down, z forward; metres) as a 4x4 matrix, written as any of
   starts a comment.
 
 A 3x4 matrix (12 numbers, the last row ``0 0 0 1`` implied) is also accepted. The rotation must
-be orthonormal (within 1e-4) with determinant +1.
+be orthonormal (within 1e-4) with determinant +1 (a scale, a shear or a reflection is refused).
 """
 from __future__ import annotations
 

@@ -19,8 +19,10 @@ def read_text_file(path: str | Path, what: str = "file") -> str:
     """The text of ``path`` (UTF-8); :class:`InputError` naming the file when it is missing, a
     folder, unreadable, binary or not UTF-8."""
     path = Path(path)
+    if path.is_dir():
+        raise InputError(path, f"{what} is a folder, not a file")
     if not path.is_file():
-        raise InputError(path, f"{what} not found" + (" (it is a folder)" if path.is_dir() else ""))
+        raise InputError(path, f"{what} not found")
     try:
         data = path.read_bytes()
     except OSError as exc:
