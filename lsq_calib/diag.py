@@ -620,6 +620,7 @@ def _odometry_overlay(args: argparse.Namespace) -> int:
     from .geometry import se3_inverse, transform_points
     from .mapping import accumulate_scans
     from .odometry import OdometryResult, cached_lidar_poses, estimate_lidar_poses
+    from .viz import save_png
 
     config = _settings(args)
     seq = _open(args, config)
@@ -671,16 +672,16 @@ def _odometry_overlay(args: argparse.Namespace) -> int:
             image, seq.camera, transform_points(T_cam_lidar, p_still)),
     }
     for name, rgb in views.items():
-        cv2.imwrite(str(args.out / name), rgb[:, :, ::-1])
+        save_png(args.out / name, np.ascontiguousarray(rgb))
         print(f"wrote {args.out / name}")
     bev = render_bird_eye(p_world, T_world_lidar)
-    cv2.imwrite(str(args.out / "odometry_map_bev.png"), bev[:, :, ::-1])
+    save_png(args.out / "odometry_map_bev.png", np.ascontiguousarray(bev))
     print(f"wrote {args.out / 'odometry_map_bev.png'} (top view, 5 cm/pixel, colour = height)")
     # enlarged crops of the image centre (bridge, poles, signs), one row per view
     w = image.shape[1]
     crops = [cv2.resize(v[:, w // 4: 3 * w // 4], None, fx=1.5, fy=1.5, interpolation=cv2.INTER_NEAREST)
              for v in views.values()]
-    cv2.imwrite(str(args.out / "odometry_crops_frame0.png"), np.vstack(crops)[:, :, ::-1])
+    save_png(args.out / "odometry_crops_frame0.png", np.ascontiguousarray(np.vstack(crops)))
     print(f"wrote {args.out / 'odometry_crops_frame0.png'} (rows: map, single scan, map without motion; "
           f"extrinsic: {source})")
     return 0
