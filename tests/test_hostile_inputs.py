@@ -99,11 +99,32 @@ def sample_base(root: Path, n: int = 3) -> Path:
     return root / "kitti"
 
 
-BASES: dict[str, Callable[[Path], Path]] = {"folder": folder_base, "kitti": kitti_base, "sample": sample_base}
+def raw_base(root: Path, n: int = 3) -> Path:
+    """A KITTI raw drive (date folder with the shared sample's raw calibration, image_02/ and
+    velodyne_points/ holding its first ``n`` frames, and image_02/timestamps.txt); returns the drive."""
+    kitti = sample_base(root / "copy", n)
+    src = Path(os.environ[KITTI_SAMPLE_ENV]) / "raw_calib"
+    date = root / "2011_09_26"
+    drive = date / "2011_09_26_drive_0060_sync"
+    (drive / "image_02").mkdir(parents=True)
+    (drive / "velodyne_points").mkdir()
+    for name in ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt", "calib_imu_to_velo.txt"):
+        shutil.copy(src / name, date / name)
+    shutil.move(str(_seq(kitti) / "image_2"), str(drive / "image_02" / "data"))
+    shutil.move(str(_seq(kitti) / "velodyne"), str(drive / "velodyne_points" / "data"))
+    shutil.rmtree(root / "copy")
+    (drive / "image_02" / "timestamps.txt").write_text(
+        "".join(f"2011-09-26 13:02:{25 + 0.1 * i:012.9f}\n" for i in range(n)))
+    return drive
+
+
+BASES: dict[str, Callable[[Path], Path]] = {"folder": folder_base, "kitti": kitti_base, "sample": sample_base,
+                                            "raw": raw_base}
 DATASET_ARGS = {
     "folder": lambda d: ["--dataset", "folder", "--path", str(d)],
     "kitti": lambda d: ["--dataset", "kitti", "--root", str(d), "--seq", "0"],
     "sample": lambda d: ["--dataset", "kitti", "--root", str(d), "--seq", "0"],
+    "raw": lambda d: ["--dataset", "kitti-raw", "--path", str(d)],
 }
 
 
@@ -168,6 +189,10 @@ def _gt(text: str) -> Callable[[Path, Path], None]:
 
 def _calib(key: str, value: str) -> Callable[[Path, Path], None]:
     return lambda d, t: _replace_line(_seq(d) / "calib.txt", key, value)
+
+
+def _raw(name: str, key: str, value: str) -> Callable[[Path, Path], None]:
+    return lambda d, t: _replace_line(d.parent / name, key, value)
 
 
 def _write(rel: str, data: bytes | str) -> Callable[[Path, Path], None]:
@@ -348,6 +373,23 @@ CASES = [
          lambda d, t: _png(_first(_seq(d) / "image_2", 1), 1000, 300), expect=("000001.png", "1000x300")),
     Case("sample-init-binary", "sample", args=_init_file(BINARY), expect=("init.txt", "binary")),
     Case("sample-P2-not-numeric", "sample", _calib("P2", "n/a"), expect=("calib.txt", "'P2' is not numeric")),
+    # --- a KITTI raw drive from the shared sample's raw calibration
+    Case("raw-velo-to-cam-scaled", "raw", _raw("calib_velo_to_cam.txt", "R", "2 0 0 0 3 0 0 0 5"),
+         expect=("calib_velo_to_cam.txt", "not a rigid transform")),
+    Case("raw-velo-to-cam-reflection", "raw", _raw("calib_velo_to_cam.txt", "R", "-1 0 0 0 1 0 0 0 1"),
+         expect=("calib_velo_to_cam.txt", "reflection")),
+    Case("raw-R-rect-scaled", "raw", _raw("calib_cam_to_cam.txt", "R_rect_00", "1 0 0 0 1 0 0 0 1.5"),
+         expect=("calib_cam_to_cam.txt", "R_rect_00")),
+    Case("raw-P-rect-skew", "raw", _raw("calib_cam_to_cam.txt", "P_rect_02",
+                                        "721.5 4.0 609.6 44.9 0 721.5 172.9 0.2 0 0 1 0.003"),
+         expect=("calib_cam_to_cam.txt", "skew")),
+    Case("raw-P-rect-not-numeric", "raw", _raw("calib_cam_to_cam.txt", "P_rect_02", "see the paper"),
+         expect=("calib_cam_to_cam.txt", "'P_rect_02' is not numeric")),
+    Case("raw-cam-to-cam-binary", "raw", lambda d, t: (d.parent / "calib_cam_to_cam.txt").write_bytes(BINARY),
+         expect=("calib_cam_to_cam.txt", "binary")),
+    Case("raw-timestamps-not-increasing", "raw", lambda d, t: (d / "image_02" / "timestamps.txt").write_text(
+        "2011-09-26 13:02:25.1\n2011-09-26 13:02:25.0\n2011-09-26 13:02:25.2\n"),
+         expect=("timestamps.txt", "not increasing")),
 ]
 
 
@@ -404,12 +446,13 @@ def test_hostile_input_fails_cleanly_before_side_effects(tmp_path: Path, case: C
     assert not (tmp_path / "result").exists(), "the result folder was made although the inputs are bad"
 
 
-@pytest.mark.parametrize("base", ["folder", "kitti", "sample"])
+@pytest.mark.parametrize("base", ["folder", "kitti", "sample", "raw"])
 def test_bases_are_good(tmp_path: Path, base: str) -> None:
     """Each base loads, so the failures above are due to the one thing each case breaks."""
     dataset = BASES[base](tmp_path)
-    kind = "folder" if base == "folder" else "kitti"
-    seq = open_sequence(kind, path=dataset, root=dataset, seq="0")
+    kind = {"folder": "folder", "raw": "kitti-raw"}.get(base, "kitti")
+    where = {"root": dataset, "seq": "0"} if kind == "kitti" else {"path": dataset}
+    seq = open_sequence(kind, **where)
     assert len(seq) == 3 and seq.T_cam_lidar_gt is not None
 
 
