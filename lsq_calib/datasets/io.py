@@ -259,6 +259,16 @@ def read_poses_txt(path: str | Path) -> np.ndarray:
     rows = read_pose_rows(path, 12, "3x4 row-major")
     T = np.tile(np.eye(4), (len(rows), 1, 1))
     T[:, :3, :4] = rows.reshape(-1, 3, 4)
+    return require_rigid_poses(T, path)
+
+
+def require_rigid_poses(T: np.ndarray, path: str | Path) -> np.ndarray:
+    """Poses (N, 4, 4) when every one is rigid (:func:`rigid_problem`), else :class:`InputError`
+    naming the file and the first pose (counted from 1 over the pose lines) that is not."""
+    for k, pose in enumerate(T):
+        problem = rigid_problem(pose)
+        if problem is not None:
+            raise InputError(path, f"pose {k + 1} of {len(T)} is not a rigid transform: {problem}")
     return T
 
 

@@ -49,7 +49,14 @@ from ..camera import Camera, require_pinhole
 from ..errors import ConfigError, InputError
 from ..geometry import is_rigid
 from .base import VELODYNE_KITTI, Sequence
-from .io import read_key_value_file, read_pose_rows, read_text_file, read_velodyne_bin, require_matrix
+from .io import (
+    read_key_value_file,
+    read_pose_rows,
+    read_text_file,
+    read_velodyne_bin,
+    require_matrix,
+    require_rigid_poses,
+)
 from .kitti import IMAGE_SUFFIXES, anchor_first, image_size, list_files
 from .kitti_raw import read_raw_timestamps
 
@@ -240,6 +247,7 @@ def read_kitti360_poses(path: Path) -> dict[int, np.ndarray]:
         raise InputError(path, "the first number of each pose line must be a frame number")
     T = np.tile(np.eye(4), (len(rows), 1, 1))
     T[:, :3, :4] = rows[:, 1:].reshape(-1, 3, 4)
+    require_rigid_poses(T, path)
     return {int(f): T[k] for k, f in enumerate(rows[:, 0])}
 
 
