@@ -24,8 +24,10 @@ def require_pinhole(K: np.ndarray, source: str | Path, what: str = "K") -> np.nd
     """``K`` (3, 3) when it is a pinhole without skew: ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]``;
     else :class:`InputError` naming ``source`` (a file) and ``what`` (the matrix), saying what to do."""
     K = np.asarray(K, dtype=float)
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
-        raise InputError(source, f"{what} must be 3x3 and finite")
+    if K.shape != (3, 3):
+        raise InputError(source, f"{what} must be 3x3, got shape {K.shape}")
+    if not np.all(np.isfinite(K)):
+        raise InputError(source, f"{what} (fx, fy, cx, cy) has NaN or infinite values")
     if not np.allclose(K[2], [0.0, 0.0, 1.0], rtol=0.0, atol=1e-9):
         raise InputError(source, f"the last row of {what} is {' '.join(f'{v:g}' for v in K[2])}, not 0 0 1: "
                                  "not a pinhole intrinsic matrix (divide it by its K[2, 2] if it is a scaled one)")
@@ -114,7 +116,8 @@ class Camera:
         except (ValueError, TypeError) as exc:
             raise InputError(path, f"bad intrinsics value ({exc})") from None
         for name, value in (("width", width), ("height", height)):
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or value != int(value) or value <= 0:
+            if (isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value)
+                    or value != int(value) or value <= 0):
                 raise InputError(path, f"{name} must be a positive whole number of pixels, got {value!r}")
         require_pinhole(K, path)
         if not np.all(np.isfinite(dist)):

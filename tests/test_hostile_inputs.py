@@ -275,6 +275,10 @@ CASES = [
     Case("intrinsics-missing-fields", "folder", _intr("fx: 72"), expect=("intrinsics.yaml", "lacks")),
     Case("intrinsics-zero-width", "folder", _write("intrinsics.yaml", "width: 0\nheight: 40\nfx: 1\nfy: 1\ncx: 0\ncy: 0\n"),
          expect=("intrinsics.yaml", "width")),
+    Case("intrinsics-nan-width", "folder", _write("intrinsics.yaml", "width: .nan\nheight: 40\nfx: 1\nfy: 1\ncx: 0\ncy: 0\n"),
+         expect=("intrinsics.yaml", "width")),
+    Case("intrinsics-nan-fx", "folder", _write("intrinsics.yaml", "width: 80\nheight: 40\nfx: .nan\nfy: 1\ncx: 0\ncy: 0\n"),
+         expect=("intrinsics.yaml", "finite")),
     # --- folder format: extrinsic files
     Case("extrinsic-gt-binary", "folder", _write("extrinsic_gt.yaml", BINARY), expect=("extrinsic_gt.yaml", "binary")),
     Case("extrinsic-gt-scaled", "folder", _gt("T_cam_lidar: [2, 0, 0, 0, 0, 3, 0, 0, 0, 0, 5, 0, 0, 0, 0, 1]\n"),
