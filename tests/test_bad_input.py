@@ -361,3 +361,23 @@ def test_raw_missing_calibration(tmp_path: Path) -> None:
         load_kitti_raw(drive)
     with _expect(tmp_path / "elsewhere", "not found"):
         load_kitti_raw(tmp_path / "elsewhere")
+
+
+@pytest.mark.parametrize("suffix", [".pcd", ".ply"])
+@pytest.mark.parametrize("ascii_format", [True, False])
+def test_point_cloud_cut_short_is_refused_not_zero_filled(tmp_path: Path, suffix: str, ascii_format: bool) -> None:
+    """open3d reads a PCD / PLY whose body is shorter than its header says as the declared number
+    of points (zero-filled) with only a warning: the reader refuses it, and reads the whole file."""
+    import open3d as o3d
+
+    points = _points(50)[:, :3].astype(np.float64)
+    path = tmp_path / f"scan{suffix}"
+    o3d.io.write_point_cloud(str(path), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)),
+                             write_ascii=ascii_format)
+    from lsq_calib.datasets.io import read_point_cloud
+
+    np.testing.assert_allclose(read_point_cloud(path)[:, :3], points, rtol=1e-5, atol=1e-4)  # ascii: 6 digits
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) - (len(data) // 3)])
+    with _expect(path, "cut short"):
+        read_point_cloud(path)

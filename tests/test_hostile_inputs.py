@@ -249,6 +249,17 @@ def _pcd_scans(d: Path, t: Path) -> None:
         path.with_suffix(".pcd").write_bytes(b"\x00garbage, not a point cloud" * 10)
 
 
+def _ply_cut_short(d: Path, t: Path) -> None:
+    """Binary PLY scans, the second cut short (open3d would read it zero-filled)."""
+    for k, path in enumerate(sorted((d / "scans").iterdir())):
+        xyz = np.fromfile(path, np.float32).reshape(-1, 4)[:, :3]
+        path.unlink()
+        header = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(xyz)}\nproperty float x\n"
+                  "property float y\nproperty float z\nend_header\n").encode()
+        body = xyz.astype("<f4").tobytes()
+        path.with_suffix(".ply").write_bytes(header + (body[: len(body) // 2] if k == 1 else body))
+
+
 def _below_file(d: Path, t: Path) -> list[str]:
     (t / "a_file").write_text("x")
     return ["--out", str(t / "a_file" / "out")]
@@ -298,6 +309,7 @@ CASES = [
     Case("scan-dangling-link", "folder", lambda d, t: _dangling(d / "scans" / "000001.bin"),
          expect=("000001.bin", "dangling link")),
     Case("pcd-garbage", "folder", _pcd_scans, expect=("000000.pcd", "not a PCD file")),
+    Case("ply-cut-short", "folder", _ply_cut_short, expect=("000001.ply", "cut short")),
     Case("scans-missing-one", "folder", _remove("scans/000002.bin"), expect=("frame counts differ",)),
     Case("scans-folder-empty", "folder", lambda d, t: [p.unlink() for p in (d / "scans").iterdir()],
          expect=("scans", "no scan files")),

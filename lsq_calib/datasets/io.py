@@ -5,6 +5,7 @@ Every problem is raised as :class:`lsq_calib.errors.InputError` naming the file.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -101,17 +102,87 @@ def check_regular_file(path: Path, what: str) -> None:
     raise InputError(path, f"{what} not found")
 
 
+_PLY_SIZES = {"char": 1, "int8": 1, "uchar": 1, "uint8": 1, "short": 2, "int16": 2, "ushort": 2, "uint16": 2,
+              "int": 4, "int32": 4, "uint": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+
+
 def _point_cloud_header_problem(path: Path, suffix: str) -> str | None:
-    """Why ``path`` is not a PCD / PLY file by its header (``None`` when the header looks right)."""
+    """Why ``path`` is not a PCD / PLY file whose body holds what its header declares (``None``
+    when it looks right): open3d returns the declared number of points, zero-filled, with only
+    a warning when the body is cut short, so a truncated file would be read as a wrong scan."""
+    size = path.stat().st_size
     with path.open("rb") as fh:
-        head = fh.read(4096)
+        head = fh.read(65536)
     if not head:
         return "file is empty (0 bytes)"
     if suffix == ".ply":
-        return None if head.startswith(b"ply") else "not a PLY file (it does not start with 'ply')"
-    lines = [ln.split(b" ", 1)[0].strip().upper() for ln in head.splitlines() if ln.strip() and not ln.startswith(b"#")]
-    if b"FIELDS" not in lines or not any(ln == b"DATA" for ln in lines):
+        if not head.startswith(b"ply"):
+            return "not a PLY file (it does not start with 'ply')"
+        return _ply_body_problem(head, size)
+    return _pcd_body_problem(head, size)
+
+
+def _ply_body_problem(head: bytes, size: int) -> str | None:
+    end = head.find(b"end_header")
+    if end < 0:
+        return "not a PLY file (no end_header line in its first 64 KiB)"
+    body_start = head.find(b"\n", end) + 1
+    lines = [ln.split() for ln in head[:end].decode("latin-1").splitlines() if ln.strip()]
+    fmt = next((ln[1] for ln in lines if ln[0] == "format" and len(ln) > 1), None)
+    elements: list[list[Any]] = []  # [name, count, stride or None for list properties]
+    try:
+        for ln in lines:
+            if ln[0] == "element":
+                elements.append([ln[1], int(ln[2]), 0])
+            elif ln[0] == "property" and elements:
+                elements[-1][2] = None if ln[1] == "list" or elements[-1][2] is None else elements[-1][2] + _PLY_SIZES[ln[1]]
+    except (IndexError, KeyError, ValueError):
+        return "PLY header is malformed (an element or property line it cannot read)"
+    if fmt is None or not any(e[0] == "vertex" for e in elements):
+        return "PLY header lacks its format or vertex element"
+    if fmt == "ascii":
+        needed = sum(e[1] for e in elements)
+        with_body = len([ln for ln in head[body_start:].splitlines() if ln.strip()]) if size <= len(head) else needed
+        if with_body < needed:
+            return f"PLY body is cut short: {with_body} lines for the {needed} its header declares"
+        return None
+    if all(e[2] is not None for e in elements):
+        needed = sum(e[1] * e[2] for e in elements)
+        if size - body_start < needed:
+            return f"PLY body is cut short: {size - body_start} bytes for the {needed} its header declares"
+    return None
+
+
+def _pcd_body_problem(head: bytes, size: int) -> str | None:
+    fields: dict[str, list[str]] = {}
+    body_start = -1
+    offset = 0
+    for raw in head.splitlines(keepends=True):
+        offset += len(raw)
+        words = raw.decode("latin-1").split()
+        if not words or words[0].startswith("#"):
+            continue
+        fields[words[0].upper()] = words[1:]
+        if words[0].upper() == "DATA":
+            body_start = offset
+            break
+    if "FIELDS" not in fields or body_start < 0:
         return "not a PCD file (its header lacks the FIELDS and DATA lines)"
+    try:
+        points = int(fields["POINTS"][0]) if "POINTS" in fields else int(fields["WIDTH"][0]) * int(fields["HEIGHT"][0])
+        sizes = [int(v) for v in fields.get("SIZE", [])]
+        counts = [int(v) for v in fields.get("COUNT", ["1"] * len(sizes))]
+    except (KeyError, IndexError, ValueError):
+        return "PCD header is malformed (POINTS, WIDTH, HEIGHT, SIZE or COUNT unreadable)"
+    data = (fields["DATA"] or ["?"])[0].lower()
+    if data == "binary" and sizes and len(counts) == len(sizes):
+        needed = points * sum(s * c for s, c in zip(sizes, counts))
+        if size - body_start < needed:
+            return f"PCD body is cut short: {size - body_start} bytes for the {needed} its header declares"
+    elif data == "ascii" and size <= len(head):
+        lines = len([ln for ln in head[body_start:].splitlines() if ln.strip()])
+        if lines < points:
+            return f"PCD body is cut short: {lines} lines for the {points} points its header declares"
     return None
 
 
