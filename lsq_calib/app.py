@@ -157,9 +157,10 @@ def check_input_files(sequence: Sequence) -> None:
     """Every selected frame's scan read and checked, and its image's size (from a PNG header, else
     by decoding it) compared with the camera, so that a bad file stops a command before odometry runs or a
     result folder is made. Raises :class:`InputError` naming the file (a scan's reader's own
-    checks: truncated, empty, NaN, unreadable; an image that is not a regular file or has another size)."""
+    checks: truncated, empty, NaN, unreadable; an image that is not a regular file, is cut short or
+    has another size)."""
     from .datasets.io import decode_image
-    from .datasets.kitti import png_size
+    from .datasets.kitti import png_complete, png_size
 
     width, height = sequence.camera.width, sequence.camera.height
     for i in range(len(sequence)):
@@ -169,6 +170,8 @@ def check_input_files(sequence: Sequence) -> None:
         if size is None:  # not a PNG: decoded once, to be sure it is an image
             image = decode_image(image_path)
             size = (int(image.shape[1]), int(image.shape[0]))
+        elif not png_complete(image_path):
+            raise InputError(image_path, "PNG is cut short (no IEND chunk at its end): a truncated copy?")
         if size != (width, height):
             raise InputError(image_path, f"image is {size[0]}x{size[1]} but the camera expects {width}x{height}")
 

@@ -165,6 +165,11 @@ def _truncate(path: Path) -> None:
     path.write_bytes(path.read_bytes()[:-5])
 
 
+def _cut_half(path: Path) -> None:
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+
+
 BINARY = bytes(range(256)) * 8
 
 
@@ -316,6 +321,10 @@ CASES = [
     # --- folder format: images, poses, timestamps
     Case("image-wrong-size", "folder", lambda d, t: _png(d / "images" / "000002.png", W + 2, H),
          expect=("000002.png", f"{W + 2}x{H}", f"{W}x{H}")),
+    Case("image-png-cut-short", "folder", lambda d, t: _cut_half(d / "images" / "000001.png"),
+         expect=("000001.png", "cut short")),
+    Case("sample-image-cut-short", "sample", lambda d, t: _cut_half(_first(_seq(d) / "image_2", 2)),
+         expect=("000002.png", "cut short")),
     Case("image-garbage", "folder", _write("images/000001.png", b"\x89PNG but not really"),
          expect=("000001.png", "cannot decode")),
     Case("image-non-utf8-name", "folder", _non_utf8_image, expect=("000001_caf", "cannot decode")),

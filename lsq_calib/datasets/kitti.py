@@ -126,6 +126,15 @@ def png_size(path: Path) -> tuple[int, int] | None:
     return None
 
 
+def png_complete(path: Path, tail: int = 4096) -> bool:
+    """Whether a PNG file's IEND chunk is in its last ``tail`` bytes (a truncated copy has none;
+    bytes some tools append after it are allowed)."""
+    size = path.stat().st_size
+    with path.open("rb") as fh:
+        fh.seek(max(0, size - tail))
+        return b"IEND" in fh.read()
+
+
 def list_files(folder: Path, suffixes: tuple[str, ...], what: str) -> list[Path]:
     """Sorted files of ``folder`` with one of ``suffixes``; :class:`InputError` when none or no
     folder, or when an entry with such a suffix is a folder or a dangling link (it would only
