@@ -228,6 +228,12 @@ def read_image(path: str | Path, expected_shape: tuple[int, int] | None = None) 
 
     path = Path(path)
     img = decode_image(path)
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[:, :, 0]
+    if img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] not in (3, 4)):
+        raise InputError(path, f"image has shape {img.shape}; expected grey, RGB or RGBA")
+    if img.dtype not in (np.uint8, np.uint16):
+        raise InputError(path, f"image has {img.dtype} pixels; expected 8 or 16 bit")
     if img.dtype == np.uint16:
         img = (img / 257.0).round().astype(np.uint8)
     if img.ndim == 2:
