@@ -60,7 +60,7 @@ import numpy as np
 from .app import DATASET_KINDS, ArgumentParser, HelpFormatter, command_logging, open_sequence, with_odometry_poses
 from .config import CalibrationConfig
 from .datasets.synthetic import PRESETS, SyntheticConfig
-from .errors import ConfigError, LsqCalibError
+from .errors import ConfigError, InputError, LsqCalibError
 from .initial import INIT_HELP, resolve_initial_extrinsic
 from .odometry import OdometryConfig
 
@@ -508,6 +508,11 @@ def main(argv: list[str] | None = None) -> int:
         except LsqCalibError as exc:
             print(f"{PROG} {args.command}: error: {exc}", file=sys.stderr)
             return exc.exit_code
+        except OSError as exc:  # a file system refusal the checks could not foresee
+            from .app import os_error_message
+
+            print(f"{PROG} {args.command}: error: {os_error_message(exc)}", file=sys.stderr)
+            return InputError.exit_code
 
 
 def _settings(args: argparse.Namespace) -> DiagConfig:

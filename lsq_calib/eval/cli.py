@@ -9,7 +9,7 @@ from pathlib import Path
 
 from ..ablations import ABLATIONS, ablation_help
 from ..app import ArgumentParser, command_logging
-from ..errors import LsqCalibError
+from ..errors import InputError, LsqCalibError
 from .runner import run_eval
 from .specs import EvalConfig, parse_pair
 
@@ -127,6 +127,11 @@ def _main(args: argparse.Namespace) -> int:
     except LsqCalibError as exc:
         print(f"lsq-calib eval: error: {exc}".splitlines()[0], file=sys.stderr)
         return exc.exit_code
+    except OSError as exc:  # a file system refusal the checks could not foresee
+        from ..app import os_error_message
+
+        print(f"lsq-calib eval: error: {os_error_message(exc)}", file=sys.stderr)
+        return InputError.exit_code
     except KeyboardInterrupt:
         print("lsq-calib eval: interrupted (the tables hold the runs done so far)", file=sys.stderr)
         return 130

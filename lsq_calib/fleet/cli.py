@@ -8,7 +8,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from ..app import ArgumentParser, command_logging
-from ..errors import ConfigError, LsqCalibError
+from ..errors import ConfigError, InputError, LsqCalibError
 
 BATCH_EXIT_HELP = ("exit codes: 0 every job calibrated, 4 some poorly_constrained (none failed), 6 some failed or "
                    "raised an error (recorded in fleet.csv; the other jobs still ran), 2 bad manifest or result "
@@ -55,6 +55,11 @@ def _command(prog: str, parser: argparse.ArgumentParser, argv: list[str], body: 
         except LsqCalibError as exc:
             print(f"{prog}: error: {str(exc).splitlines()[0]}", file=sys.stderr)
             return exc.exit_code
+        except OSError as exc:  # a file system refusal the checks could not foresee
+            from ..app import os_error_message
+
+            print(f"{prog}: error: {os_error_message(exc)}", file=sys.stderr)
+            return InputError.exit_code
         except KeyboardInterrupt:
             print(f"{prog}: interrupted{interrupted}", file=sys.stderr)
             return 130
