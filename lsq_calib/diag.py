@@ -60,7 +60,7 @@ import numpy as np
 from .app import DATASET_KINDS, ArgumentParser, HelpFormatter, command_logging, open_sequence, with_odometry_poses
 from .config import CalibrationConfig
 from .datasets.synthetic import PRESETS, SyntheticConfig
-from .errors import ConfigError, LsqCalibError
+from .errors import ConfigError, InputError, LsqCalibError
 from .initial import INIT_HELP, resolve_initial_extrinsic
 from .odometry import OdometryConfig
 
@@ -508,6 +508,11 @@ def main(argv: list[str] | None = None) -> int:
         except LsqCalibError as exc:
             print(f"{PROG} {args.command}: error: {exc}", file=sys.stderr)
             return exc.exit_code
+        except OSError as exc:  # a file system refusal the checks could not foresee
+            from .app import os_error_message
+
+            print(f"{PROG} {args.command}: error: {os_error_message(exc)}", file=sys.stderr)
+            return InputError.exit_code
 
 
 def _settings(args: argparse.Namespace) -> DiagConfig:
@@ -620,6 +625,7 @@ def _odometry_overlay(args: argparse.Namespace) -> int:
     from .geometry import se3_inverse, transform_points
     from .mapping import accumulate_scans
     from .odometry import OdometryResult, cached_lidar_poses, estimate_lidar_poses
+    from .viz import save_png
 
     config = _settings(args)
     seq = _open(args, config)
@@ -671,16 +677,16 @@ def _odometry_overlay(args: argparse.Namespace) -> int:
             image, seq.camera, transform_points(T_cam_lidar, p_still)),
     }
     for name, rgb in views.items():
-        cv2.imwrite(str(args.out / name), rgb[:, :, ::-1])
+        save_png(args.out / name, np.ascontiguousarray(rgb))
         print(f"wrote {args.out / name}")
     bev = render_bird_eye(p_world, T_world_lidar)
-    cv2.imwrite(str(args.out / "odometry_map_bev.png"), bev[:, :, ::-1])
+    save_png(args.out / "odometry_map_bev.png", np.ascontiguousarray(bev))
     print(f"wrote {args.out / 'odometry_map_bev.png'} (top view, 5 cm/pixel, colour = height)")
     # enlarged crops of the image centre (bridge, poles, signs), one row per view
     w = image.shape[1]
     crops = [cv2.resize(v[:, w // 4: 3 * w // 4], None, fx=1.5, fy=1.5, interpolation=cv2.INTER_NEAREST)
              for v in views.values()]
-    cv2.imwrite(str(args.out / "odometry_crops_frame0.png"), np.vstack(crops)[:, :, ::-1])
+    save_png(args.out / "odometry_crops_frame0.png", np.ascontiguousarray(np.vstack(crops)))
     print(f"wrote {args.out / 'odometry_crops_frame0.png'} (rows: map, single scan, map without motion; "
           f"extrinsic: {source})")
     return 0
