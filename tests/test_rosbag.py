@@ -459,7 +459,10 @@ def test_plumb_bob_kept_by_convert_refused_by_the_dataset(scene, tmp_path: Path)
     D = [0.1, -0.02, 0.001, 0.002, 0.003]
     bag = scene_bag(tmp_path, scene, "sqlite3", D=D)
     rosbag.extract_bag(bag, tmp_path / "out")
-    assert load_folder(tmp_path / "out").camera.distortion == tuple(D)
+    # convert keeps the coefficients (the user undistorts with them); the folder reader refuses them
+    assert "0.003" in (tmp_path / "out" / "intrinsics.yaml").read_text()
+    with pytest.raises(InputError, match=r"intrinsics.yaml: distortion .* undistort them first"):
+        load_folder(tmp_path / "out")
     with pytest.raises(InputError, match=r"/camera/camera_info: the camera has plumb_bob distortion .* needs undistorted"):
         rosbag.load_rosbag(bag, cache_dir=tmp_path / "cache")
 

@@ -848,14 +848,17 @@ def load_rosbag(bag: str | Path, options: BagOptions = BagOptions(), frames: sli
         manifest = _extract_into_cache(bag, folder, options)
     if any(manifest["dropped"].values()):
         log.warning("bag %s: %d frames; dropped %s", bag, manifest["frames"], describe_dropped(manifest))
-    sequence = load_folder(folder)
-    if sequence.camera.has_distortion:
-        # the renderer takes undistorted pinholes only (lsq_calib.projection): say so now, before
-        # the odometry runs, rather than when the proxy is built; drop this when it takes distortion
+    import yaml
+
+    distortion = [float(d) for d in (yaml.safe_load((folder / "intrinsics.yaml").read_text()) or {}).get("distortion") or []]
+    if any(distortion):
+        # the renderer takes undistorted pinholes only (lsq_calib.projection), and the folder
+        # reader refuses distortion: say so in the bag's terms, before the odometry runs
         raise InputError(bag, f"{manifest['intrinsics']}: the camera has {manifest.get('distortion_model') or 'plumb_bob'} "
-                         f"distortion {list(sequence.camera.distortion)} and the calibration needs undistorted images: "
+                         f"distortion {distortion} and the calibration needs undistorted images: "
                          "use a rectified image topic (image_rect...) or undistort them (lsq-calib convert writes the "
                          "frames with the distortion in intrinsics.yaml)")
+    sequence = load_folder(folder)
     sequence = replace(sequence, name=f"rosbag/{bag.name}", pose_source=manifest["pose_source"])
     if frames is not None:
         sequence = sequence.select(frames)
