@@ -71,7 +71,7 @@ class ArgumentParser(argparse.ArgumentParser):
 
 
 @contextlib.contextmanager
-def command_logging(verbose: int, progress_bars: bool = False) -> Iterator[None]:
+def command_logging(verbose: int, progress_bars: bool = False, progress_lines: bool = False) -> Iterator[None]:
     """The log of one command, for the duration of the ``with`` block.
 
     Parameters
@@ -79,6 +79,8 @@ def command_logging(verbose: int, progress_bars: bool = False) -> Iterator[None]
     verbose : 0: the library's messages stay quiet (errors only: its findings reach the user
         through the summary and the result files); 1: INFO; 2 and more: DEBUG.
     progress_bars : tqdm bars are drawn: log lines go above them, not through them.
+    progress_lines : at ``verbose`` 0, the ``lsq_calib.progress`` log still shows (one line per
+        step of a long command, where no bar is drawn).
 
     Log lines go to ``sys.stderr`` (as it is when the block starts) in :data:`LOG_FORMAT`. The
     root logger's handlers and level and the package logger's level are put back afterwards, so
@@ -96,6 +98,10 @@ def command_logging(verbose: int, progress_bars: bool = False) -> Iterator[None]
     root.addHandler(handler)
     root.setLevel(level)
     package.setLevel(logging.ERROR if verbose <= 0 else level)
+    progress = logging.getLogger("lsq_calib.progress")
+    saved_progress = progress.level
+    if progress_lines:
+        progress.setLevel(logging.INFO)
     redirect: contextlib.AbstractContextManager = contextlib.nullcontext()
     if progress_bars and verbose > 0:
         from tqdm.contrib.logging import logging_redirect_tqdm
@@ -110,6 +116,7 @@ def command_logging(verbose: int, progress_bars: bool = False) -> Iterator[None]
             root.addHandler(old)
         root.setLevel(saved[1])
         package.setLevel(saved[2])
+        progress.setLevel(saved_progress)
 
 
 # ------------------------------------------------------------------------------ data and folders

@@ -144,8 +144,9 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
     except SystemExit as exc:  # --help, --version (0) and usage errors (3)
         return int(exc.code or 0)
-    show_progress = sys.stderr.isatty() or args.verbose > 0
-    with command_logging(args.verbose, progress_bars=show_progress):
+    # bars on a terminal; elsewhere (a CI log, nohup, a pipe) one plain line per step
+    show_progress = sys.stderr.isatty()
+    with command_logging(args.verbose, progress_bars=show_progress, progress_lines=not show_progress):
         return _main(args, show_progress)
 
 

@@ -34,6 +34,8 @@ from .report import kitti_calib_line, result_dict, ros2_static_transform_command
 from .verdict import StartUncertainty
 
 log = logging.getLogger(__name__)
+#: one plain line per step where no progress bar is drawn (stderr not a terminal: a CI log, nohup)
+progress_log = logging.getLogger("lsq_calib.progress")
 
 #: frame ids of the LiDAR and camera in ``ros2_static_transform.txt``
 ROS_PARENT_FRAME = "lidar"
@@ -167,9 +169,17 @@ def _short(value: Any) -> str:
 
 
 def _progress(show: bool, desc: str):
-    """A ``(done, total)`` callback drawing a tqdm bar, or ``None``."""
+    """A ``(done, total)`` callback drawing a tqdm bar (or a :data:`progress_log` line per tenth)."""
     if not show:
-        return None, lambda: None
+        last = [-1]
+
+        def line(done: int, total: int) -> None:
+            tenth = 10 * done // max(total, 1)
+            if tenth != last[0]:
+                last[0] = tenth
+                progress_log.info("%s: %d/%d frames", desc, done, total)
+
+        return line, lambda: None
     from tqdm import tqdm
 
     bar = tqdm(desc=desc, unit="frame", leave=False)
@@ -183,9 +193,10 @@ def _progress(show: bool, desc: str):
 
 
 def _stage_progress(show: bool, total: int, desc: str) -> tuple[Callable[[str], None], Callable[[], None]]:
-    """A callback taking one text per step: a tqdm bar over ``total`` steps (or log lines), and its closer."""
+    """A callback taking one text per step: a tqdm bar over ``total`` steps (or :data:`progress_log`
+    lines), and its closer."""
     if not show:
-        return (lambda text: log.info("%s: %s", desc, text)), (lambda: None)
+        return (lambda text: progress_log.info("%s: %s", desc, text)), (lambda: None)
     from tqdm import tqdm
 
     bar = tqdm(total=total, desc=desc, unit="step", leave=False)

@@ -108,6 +108,16 @@ def test_run_writes_every_result_file(tiny_run) -> None:
     assert "Traceback" not in stderr
 
 
+def test_a_run_without_a_terminal_prints_one_plain_line_per_step(tiny_run) -> None:
+    """stderr is not a terminal here (as in a CI log or under nohup): no bars, but each stage of
+    the calibration and of the pictures is one plain line, and nothing else of the log."""
+    _, _, _, stderr = tiny_run
+    steps = [line for line in stderr.splitlines() if line.startswith("INFO lsq_calib.progress: ")]
+    assert any(line.startswith("INFO lsq_calib.progress: calibration: ") for line in steps), stderr
+    assert any(line.startswith("INFO lsq_calib.progress: pictures: ") for line in steps), stderr
+    assert "\r" not in stderr and "INFO lsq_calib.pipeline" not in stderr
+
+
 def test_result_json_content(tiny_run) -> None:
     _, out, _, _ = tiny_run
     data = json.loads((out / "result.json").read_text())
@@ -207,7 +217,8 @@ def test_ablation_option_reaches_calibrate_and_degenerate_exits_4(tmp_path: Path
     assert code == 4
     assert seen[0].depth.dense is False and seen[0].image.edges is False and seen[0].schedule.decoupled is True
     assert seen[0].schedule.max_rounds == 1  # the --config file's calibration section still applies
-    lines = [line for line in err.strip().splitlines() if not line.startswith("lsq-calib: no --dataset")]
+    lines = [line for line in err.strip().splitlines()
+             if not line.startswith(("lsq-calib: no --dataset", "INFO lsq_calib.progress"))]
     assert lines == ["lsq-calib: error: only 12 Gaussians are seen in 2 frames"]
     assert "only 12 Gaussians" in json.loads((tmp_path / "o" / "run.json").read_text())["error"]
     # -v shows the log
