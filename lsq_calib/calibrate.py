@@ -515,6 +515,15 @@ def _record(stage: str, level: float, rnd: int, res: SolveResult, T_before: np.n
 
 
 # ------------------------------------------------------------------------------ calibrate()
+def check_frame_count(n_frames: int, config: CalibrationConfig, name: str) -> None:
+    """:class:`ConfigError` when ``n_frames`` cannot give photo-consistency its views: every
+    observed Gaussian must be seen in ``image.min_views`` frames."""
+    need = config.image.min_views
+    if n_frames < need:
+        raise ConfigError(f"{name}: {n_frames} frame{'s' if n_frames != 1 else ''}, but photo-consistency needs each "
+                          f"Gaussian seen in image.min_views = {need} frames: give at least {need} frames")
+
+
 def _inputs(sequence: Sequence, T_cam_lidar_init: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
     """(T_init, T_world_lidar) of a run, or :class:`ConfigError`."""
     if sequence.T_world_lidar is None:
@@ -601,6 +610,7 @@ def calibrate(
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
     T_init, T_world_lidar = _inputs(sequence, T_cam_lidar_init)
+    check_frame_count(len(sequence), config, sequence.name)
     say = progress or (lambda text: None)
     deskew = config.map.deskew and sequence.sweep is not None
     if deskew:

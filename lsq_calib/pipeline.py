@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from .app import open_sequence, prepare_out_dir, with_odometry_poses, write_json
-from .calibrate import CalibrationResult
+from .calibrate import CalibrationResult, check_frame_count
 from .config import CalibrationConfig
 from .datasets.base import Sequence
 from .datasets.synthetic import PRESETS, SyntheticConfig
@@ -320,6 +320,7 @@ def run(config: RunConfig, show_progress: bool = False) -> RunSummary:
     sequence = open_sequence(config.dataset, synthetic=config.synthetic, root=config.root, seq=config.seq,
                              path=config.path, camera=config.camera, frames=config.frames, drive=config.drive,
                              options=config.dataset_options)
+    check_frame_count(len(sequence), config.calibration, sequence.name)
     # the start is chosen (and a bad --init refused) before the result folder and the odometry
     T_init, init_source = resolve_initial_extrinsic(config.init, sequence, config.seed)
     start = start_uncertainty(config.init, config.init_uncertainty)

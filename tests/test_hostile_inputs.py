@@ -358,6 +358,8 @@ CASES = [
          expect=("times.txt", "counts differ")),
     # --- options and config files
     Case("frames-step-zero", "folder", args=lambda d, t: ["--frames", "0:4:0"], expect=("0:4:0", "step"), code=3),
+    Case("two-frames", "folder", args=lambda d, t: ["--frames", "0:2"], expect=("2 frames", "min_views", "at least 3"),
+         code=3),
     Case("frames-not-numbers", "folder", args=lambda d, t: ["--frames", "a:b"], expect=("a:b", "integers"), code=3),
     Case("perturb-nan", "folder", args=lambda d, t: ["--init", "perturb:nan,0"], expect=("perturb:nan,0", "finite"),
          code=3),
