@@ -1,7 +1,9 @@
-"""Shared fixtures: the real KITTI sample (from LSQ_CALIB_KITTI_SAMPLE) and seeded RNGs."""
+"""Shared fixtures: the real KITTI sample (from LSQ_CALIB_KITTI_SAMPLE) and seeded RNGs; the
+run's time per test file, printed at the end."""
 from __future__ import annotations
 
 import os
+from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -9,6 +11,22 @@ import pytest
 
 KITTI_SAMPLE_ENV = "LSQ_CALIB_KITTI_SAMPLE"
 KITTI360_SAMPLE_ENV = "LSQ_CALIB_KITTI360_SAMPLE"
+
+#: test file -> seconds spent in its tests (setup, call and teardown)
+_FILE_SECONDS: defaultdict[str, float] = defaultdict(float)
+
+
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    _FILE_SECONDS[report.nodeid.split("::")[0]] += report.duration
+
+
+def pytest_terminal_summary(terminalreporter) -> None:
+    """Time per test file, slowest first (where the suite's time goes, and what CI pays for)."""
+    if not _FILE_SECONDS:
+        return
+    terminalreporter.write_sep("-", "time per test file")
+    for name, seconds in sorted(_FILE_SECONDS.items(), key=lambda item: -item[1]):
+        terminalreporter.write_line(f"{seconds:8.1f} s  {name}")
 
 
 @pytest.fixture
