@@ -1,5 +1,5 @@
-"""Hard drives end to end (slow): the synthetic crawl in traffic is never `calibrated` while
-wrong, and a run that walks off comes back `failed` with a non-zero exit code."""
+"""Hard drives end to end (slow): the synthetic crawl in traffic calibrates and is never
+`calibrated` while wrong, and a run that walks off comes back `failed` with a non-zero exit code."""
 from __future__ import annotations
 
 import json
@@ -40,11 +40,10 @@ def test_traffic_crawl_is_never_calibrated_while_wrong(traffic_runs) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="issue 16 open: the crawl's answers lie within 0.12 deg / 2.3 cm but its covariance "
-                          "reads translation sigmas of 0.10-0.23 m (poorly_constrained); docs/results.md",
-                   strict=False)
 def test_traffic_crawl_calibrates_from_three_starts(traffic_runs) -> None:
-    """The issue's target: every run `calibrated` within 0.15 deg / 3 cm."""
+    """Issue 16's target: every run `calibrated` within 0.15 deg / 3 cm. Measured (2026-12-17,
+    edge loss threshold 1.5 px): 0.069-0.073 deg / 2.36-2.39 cm, sigmas 0.9-1.3 cm; with the
+    threshold at 0.4 px the same answers read sigmas of 0.10-0.23 m (poorly constrained)."""
     assert all(status == "calibrated" and e_r <= 0.15 and e_t <= 0.03 for status, e_r, e_t, _ in traffic_runs)
 
 
