@@ -23,7 +23,9 @@ Run (minutes per run; the whole benchmark takes a few hours on 2 cores)::
 The samples are found at ``$LSQ_CALIB_KITTI_SAMPLE`` / ``$LSQ_CALIB_KITTI360_SAMPLE`` or beside
 the project in ``../shared/data``. The result folder (``--out``, default
 ``out/benchmark_calibrate``) is overwritten; each dataset's tables (``results.csv``,
-``summary.md``, ``summary.csv``) are those of ``python -m lsq_calib.eval``.
+``summary.md``, ``summary.csv``) are those of ``python -m lsq_calib.eval``; each dataset also gets its
+median time per phase of ``calibrate()`` (proxy, data, geometry and image stages, covariance,
+verdict) and the time of its opening and odometry.
 """
 from __future__ import annotations
 
@@ -31,6 +33,7 @@ import argparse
 import os
 import statistics
 import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -85,6 +88,15 @@ def print_runs(records: list[RunRecord]) -> None:
 
 def _median(values: list[float]) -> float:
     return statistics.median(values) if values else float("nan")
+
+
+def print_phases(name: str, records: list[RunRecord], outside_runs_s: float) -> None:
+    """Median seconds per phase of ``calibrate()`` over the runs of one dataset, and the time the
+    dataset took outside its runs (opening it and the LiDAR odometry, once per dataset)."""
+    phases = [dict(r.phase_s) for r in records if r.ok and r.phase_s]
+    names = list(dict.fromkeys(k for p in phases for k in p))
+    medians = ", ".join(f"{k} {fmt(_median([p[k] for p in phases if k in p]), 1)}" for k in names)
+    print(f"  time per phase (median s): {medians or 'none'}; dataset and odometry (once): {outside_runs_s:.1f} s")
 
 
 def print_medians_and_targets(name: str, records: list[RunRecord]) -> list[bool]:
@@ -145,6 +157,7 @@ def run_benchmark(args: argparse.Namespace) -> int:
     print(f"datasets: {', '.join(names)}; {args.starts} start(s) at 2 deg / 0.2 m"
           + ("" if args.no_axis_aligned else " + axis-aligned") + f"; results in {args.out}")
     records: dict[str, list[RunRecord]] = {}
+    outside: dict[str, float] = {}
     for name in names:
         spec, frames = DATASETS[name]
         spec = spec.format(kitti=args.kitti, kitti360=args.kitti360)
@@ -154,13 +167,18 @@ def run_benchmark(args: argparse.Namespace) -> int:
         try:
             if args.config is not None:
                 config = replace(merge_config_file(config, args.config), out=args.out / name, force=True)
+            t0 = time.perf_counter()
             records[name] = run_eval(config, progress=lambda text: print(text, flush=True))
+            outside[name] = time.perf_counter() - t0 - sum(r.wall_time_s for r in records[name])
         except LsqCalibError as exc:
             print(f"benchmark: {name}: error: {exc}", file=sys.stderr)
             records[name] = []
     print()
     print_runs([r for runs in records.values() for r in runs])
-    outcomes = [met for name, runs in records.items() for met in print_medians_and_targets(name, runs)]
+    outcomes = []
+    for name, runs in records.items():
+        outcomes += print_medians_and_targets(name, runs)
+        print_phases(name, runs, outside.get(name, float("nan")))
     print(f"\ntargets met: {sum(outcomes)} of {len(outcomes)}; load average at end: {os.getloadavg()}")
     return 0 if all(runs and all(r.ok for r in runs) for runs in records.values()) else 1
 

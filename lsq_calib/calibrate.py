@@ -153,7 +153,9 @@ class CalibrationResult:
         (:mod:`lsq_calib.verdict`); ``status`` is its status.
     decisions : what the run decided from the data (keyframes and their excitation, contour
         window, edge term, pyramid scales), apart from what ``config`` asked for.
-    timings_s : wall time per phase, s.
+    timings_s : wall time per phase, s: ``proxy``, ``data`` (keyframes, images, edges),
+        ``optimisation`` (split into ``geometry``, the geometry stages' LM, and ``image_stages``,
+        the rest), ``covariance``, ``verdict`` (its cross-check), ``total``.
     n_gaussians : size of the proxy.
     config : the configuration passed in.
     proxy : the final proxy (geometry and appearance).
@@ -649,6 +651,10 @@ def calibrate(
     ctx = StageContext(config, proxy, priority, window, sequence.T_cam_lidar_gt, T_init, start)
     state = run_schedule(schedule, data, RunState(blocks), ctx, say)
     timings["optimisation"] = time.perf_counter() - t
+    # the optimisation's split: LM in the geometry stages, everything else (image stages, their
+    # terms' set-up and renders) in the image stages
+    timings["geometry"] = sum(r.wall_time_s for r in state.records if r.stage == "geometry")
+    timings["image_stages"] = timings["optimisation"] - timings["geometry"]
 
     t = time.perf_counter()
     uncertainty = _uncertainty(state, config)
@@ -656,7 +662,9 @@ def calibrate(
     findings = ([edge_finding] if edge_finding else []) + state.undone + uncertainty.findings
     if not state.converged and state.records:
         findings.append(_not_converged(state.records[-1], config))
+    t = time.perf_counter()
     verdict = _verdict(data, T_init, state.T_cam_lidar, start, findings, schedule, config, uncertainty.covariance)
+    timings["verdict"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t_start
     log.info("verdict: %s%s", verdict.status.value, "".join(f"; {r}" for r in verdict.reasons))
     return _result(sequence, config, state, proxy, uncertainty, T_init, tuple(findings), verdict, decisions, timings)

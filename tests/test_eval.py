@@ -176,7 +176,12 @@ def test_a_failing_run_is_recorded_not_fatal(tmp_path: Path, monkeypatch: pytest
     assert [r.status for r in records] == ["failed", "ok"]
     assert records[0].error.startswith("DegenerateError: fewer than 100") and np.isnan(records[0].E_r_deg)
     assert records[0].verdict == "" and records[1].verdict in ("calibrated", "poorly_constrained", "failed")
-    assert read_csv(tmp_path / "out" / "results.csv")[1]["verdict"] == records[1].verdict
+    rows = read_csv(tmp_path / "out" / "results.csv")
+    assert rows[1]["verdict"] == records[1].verdict
+    # the phase times: columns of the successful run (a failed one leaves them empty)
+    assert rows[0]["time_total_s"] == "" and float(rows[1]["time_total_s"]) > 0
+    phases = dict(records[1].phase_s)
+    assert np.isclose(phases["geometry"] + phases["image_stages"], phases["optimisation"])
     average = [r for r in read_csv(tmp_path / "out" / "summary.csv") if r["dataset"] == "Average"][0]
     assert (average["n_runs"], average["n_ok"], average["n_failed"]) == ("2", "1", "1")
     assert np.isclose(float(average["E_r_mean_deg"]), records[1].E_r_deg)

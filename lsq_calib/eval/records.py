@@ -47,6 +47,8 @@ class RunRecord:
         ``failed``; empty when the run raised) and its reasons.
     T_cam_lidar : (16,) the estimate, row-major (NaN for a failed run).
     T_cam_lidar_init : (16,) the start, row-major.
+    phase_s : ``(phase, seconds)`` of the run's :attr:`CalibrationResult.timings_s` (empty for a
+        failed run); ``results.csv`` columns ``time_<phase>_s``.
     """
 
     dataset: str
@@ -82,6 +84,7 @@ class RunRecord:
     T_cam_lidar_init: tuple[float, ...]
     verdict: str = ""
     verdict_reasons: tuple[str, ...] = ()
+    phase_s: tuple[tuple[str, float], ...] = ()
 
     @property
     def ok(self) -> bool:
@@ -124,6 +127,7 @@ class RunRecord:
             "T_cam_lidar_row_major": " ".join(f"{v:.9g}" for v in self.T_cam_lidar),
             "T_cam_lidar_init_row_major": " ".join(f"{v:.9g}" for v in self.T_cam_lidar_init),
         })
+        row.update({f"time_{phase}_s": seconds for phase, seconds in self.phase_s})
         return row
 
 

@@ -79,6 +79,7 @@ def run_once(sequence: Sequence, spec: DatasetSpec, ablation: str, start: Start,
         wall_time_s=wall, peak_rss_mib=peak_rss_mib(), n_gaussians=int(result.n_gaussians),
         warnings=tuple(result.warnings), T_cam_lidar=tuple(float(v) for v in np.ravel(result.T_cam_lidar)),
         verdict=result.status, verdict_reasons=tuple(result.verdict.reasons),
+        phase_s=tuple((k, float(v)) for k, v in result.timings_s.items()),
     )
 
 
