@@ -191,10 +191,10 @@ def _write_sequence(tmp_path: Path, scans: list[np.ndarray]) -> Sequence:
     )
 
 
-def test_cache_reused_and_invalidated(tmp_path, synthetic_scans, monkeypatch):
-    scans, _ = synthetic_scans
-    seq = _write_sequence(tmp_path, scans[:3])
-    calls = []
+@pytest.fixture
+def odometry_calls(monkeypatch) -> list[int]:
+    """One entry per call of the odometry itself (the cache's misses)."""
+    calls: list[int] = []
     real = odometry.estimate_lidar_poses
 
     def counting(*args, **kwargs):
@@ -202,6 +202,13 @@ def test_cache_reused_and_invalidated(tmp_path, synthetic_scans, monkeypatch):
         return real(*args, **kwargs)
 
     monkeypatch.setattr(odometry, "estimate_lidar_poses", counting)
+    return calls
+
+
+def test_cache_reused_and_invalidated(tmp_path, synthetic_scans, odometry_calls):
+    scans, _ = synthetic_scans
+    seq = _write_sequence(tmp_path, scans[:3])
+    calls = odometry_calls
     cache = tmp_path / "cache" / "poses.npz"
     first = cached_lidar_poses(seq, cache)
     assert len(calls) == 1 and cache.is_file()
@@ -225,18 +232,11 @@ def test_cache_reused_and_invalidated(tmp_path, synthetic_scans, monkeypatch):
     assert len(calls) == 3
 
 
-def test_cache_is_keyed_by_scan_content_not_names_and_sizes(tmp_path, synthetic_scans, monkeypatch):
+def test_cache_is_keyed_by_scan_content_not_names_and_sizes(tmp_path, synthetic_scans, odometry_calls):
     """Another dataset whose scans have the same names and sizes, or a scan edited in place (same
     size, modification time put back), must not reuse the cached poses."""
     scans, _ = synthetic_scans
-    calls = []
-    real = odometry.estimate_lidar_poses
-
-    def counting(*args, **kwargs):
-        calls.append(1)
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(odometry, "estimate_lidar_poses", counting)
+    calls = odometry_calls
     cache = tmp_path / "out" / "lidar_odometry.npz"
     first = _write_sequence(tmp_path / "a", scans[:3])
     cached_lidar_poses(first, cache)
