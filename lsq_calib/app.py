@@ -171,7 +171,7 @@ def check_input_files(sequence: Sequence) -> None:
     from .datasets.io import decode_image
     from .datasets.kitti import png_complete, png_size
 
-    width, height = sequence.camera.width, sequence.camera.height
+    height, width = sequence.recorded_shape
     for i in range(len(sequence)):
         sequence.scan(i)
         image_path = Path(sequence.image_paths[i])

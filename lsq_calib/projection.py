@@ -13,10 +13,8 @@ into the world) seen by a pinhole camera at pose ``exp(xi) @ T_cam_world`` the k
 
 plus the image covariance itself (forward only, used for pixel footprints) and, on request,
 ``dq / d[mu (3), s (3), r (3), rho (3), phi (3)]`` (6, 15), where ``xi = [rho, phi]`` is the left
-perturbation of ``T_cam_world`` (``T <- exp(xi) @ T``), evaluated at ``xi = 0``.
-
-Cameras are rectified (no distortion): images with lens distortion must be undistorted by the
-caller (``cv2.undistort``) and rendered with the distortion-free intrinsics.
+perturbation of ``T_cam_world`` (``T <- exp(xi) @ T``), evaluated at ``xi = 0``. The camera is a pinhole (distorted recordings are
+undistorted when read, :mod:`lsq_calib.lens`).
 
 The symbolic function is evaluated over all Gaussians at once with ``casadi.Function.map``
 (threaded); it can be JIT-compiled with the system C compiler (``jit=True``), with the
@@ -230,8 +228,6 @@ class ProjectionKernel:
     @staticmethod
     def camera_vector(T_cam_world: np.ndarray, camera: Camera, dilation: float, xi: np.ndarray | None = None) -> np.ndarray:
         """The kernel's shared input (23,): ``R`` row-major, ``t``, ``xi``, ``fx, fy, cx, cy``, dilation."""
-        if camera.has_distortion:
-            raise ConfigError("the Gaussian renderer needs an undistorted camera: undistort the images first")
         T = np.asarray(T_cam_world, dtype=float)
         xi = np.zeros(6) if xi is None else np.asarray(xi, dtype=float)
         return np.r_[T[:3, :3].ravel(), T[:3, 3], xi, camera.fx, camera.fy, camera.cx, camera.cy, float(dilation)]

@@ -421,7 +421,7 @@ def build_proxy(
 
     Parameters
     ----------
-    sequence : the frames (images must be undistorted: the camera has no distortion).
+    sequence : the frames (a pinhole camera: distorted recordings are undistorted as they are read).
     T_world_lidar : (N, 4, 4) LiDAR poses.
     T_cam_lidar_init : (4, 4) initial extrinsic.
     config : construction settings.
@@ -433,8 +433,6 @@ def build_proxy(
     n = len(sequence)
     if T_world_lidar.shape != (n, 4, 4):
         raise ConfigError(f"T_world_lidar has shape {T_world_lidar.shape}, expected ({n}, 4, 4)")
-    if sequence.camera.has_distortion:
-        raise ConfigError("build_proxy needs undistorted images (a camera without distortion)")
     scans = [sequence.scan(i) for i in range(n)]
     if moving is None and config.remove_moving_clusters and n > 1:
         moving = moving_scan_points(sequence, scans, T_world_lidar, config)

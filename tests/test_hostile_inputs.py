@@ -240,11 +240,11 @@ def _non_utf8_image(d: Path, t: Path) -> None:
 
 
 def _non_utf8_dataset_path(d: Path, t: Path) -> Path:
-    """The dataset moved below a non-UTF-8 folder name, with lens distortion in its intrinsics."""
+    """The dataset moved below a non-UTF-8 folder name, with a bad distortion entry in its intrinsics."""
     moved = d.parent / NON_UTF8 / "rig"
     moved.parent.mkdir()
     d.rename(moved)
-    _intr("fx: 72\nfy: 72\ncx: 40\ncy: 20\ndistortion: [0.1, 0, 0, 0, 0]")(moved, t)
+    _intr("fx: 72\nfy: 72\ncx: 40\ncy: 20\ndistortion: [0.1, 0, 0]")(moved, t)
     return moved
 
 
@@ -278,11 +278,14 @@ def _not_empty_out(d: Path, t: Path) -> list[str]:
 
 CASES = [
     # --- folder format: intrinsics
-    Case("intrinsics-distortion", "folder", _intr("fx: 72\nfy: 72\ncx: 40\ncy: 20\ndistortion: [0.1, 0, 0, 0, 0]"),
-         expect=("intrinsics.yaml", "distortion", "undistort")),
-    Case("intrinsics-8-coefficients", "folder",
-         _intr("fx: 72\nfy: 72\ncx: 40\ncy: 20\ndistortion: [0, 0, 0, 0, 0, 0.01, 0, 0]"),
-         expect=("intrinsics.yaml", "distortion")),
+    Case("intrinsics-distortion-count", "folder", _intr("fx: 72\nfy: 72\ncx: 40\ncy: 20\ndistortion: [0.1, 0, 0]"),
+         expect=("intrinsics.yaml", "distortion model plumb_bob takes 4 or 5 coefficients, got 3")),
+    Case("intrinsics-fisheye-6-coefficients", "folder",
+         _intr("fx: 72\nfy: 72\ncx: 40\ncy: 20\ndistortion_model: equidistant\ndistortion: [0, 0, 0, 0, 0, 0.01]"),
+         expect=("intrinsics.yaml", "equidistant takes 4 coefficients")),
+    Case("intrinsics-unknown-model", "folder",
+         _intr("fx: 72\nfy: 72\ncx: 40\ncy: 20\ndistortion_model: omnidirectional\ndistortion: [0.1, 0, 0, 0]"),
+         expect=("intrinsics.yaml", "unknown distortion model 'omnidirectional'")),
     Case("intrinsics-skew", "folder", _intr("K: [[72, 2.5, 40], [0, 72, 20], [0, 0, 1]]"),
          expect=("intrinsics.yaml", "skew")),
     Case("intrinsics-last-row", "folder", _intr("K: [[72, 0, 40], [0, 72, 20], [0, 0, 3]]"),

@@ -83,12 +83,9 @@ def test_chunked_evaluation_matches_small_calls(rng):
         np.testing.assert_array_equal(small.conic, big.conic[lo:hi])
 
 
-def test_kernel_handles_empty_input_and_rejects_distortion():
+def test_kernel_handles_empty_input_and_rejects_bad_threads():
     k = ProjectionKernel(jit=False)
     out = k.project(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)), np.eye(4), CAM, want_jacobians=True)
     assert out.uv.shape == (0, 2) and out.jacobian.shape == (0, N_OUT, N_DIFF)
-    with pytest.raises(ConfigError):
-        k.project(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), np.eye(4),
-                  Camera(700, 700, 600, 180, 1242, 375, (0.1, 0.0, 0.0, 0.0, 0.0)))
     with pytest.raises(ConfigError):
         ProjectionKernel(n_threads=0)

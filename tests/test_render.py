@@ -108,8 +108,6 @@ def test_empty_and_bad_inputs(rng):
         render(proxy, CAM, np.eye(4), frame_index=7)
     with pytest.raises(ConfigError):
         render(proxy, CAM, np.eye(4), pixels=np.array([[1e6, 3.0]]))
-    with pytest.raises(ConfigError):
-        render(proxy, Camera(40, 40, 20, 15, 40, 30, (0.1, 0, 0, 0, 0)), np.eye(4))
 
 
 # --------------------------------------------------------------------------- Jacobians

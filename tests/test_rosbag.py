@@ -16,11 +16,13 @@ pytest.importorskip("rosbags")
 
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore  # noqa: E402
 
+from lsq_calib.camera import Camera  # noqa: E402
 from lsq_calib.cli import main as cli_main  # noqa: E402
 from lsq_calib.datasets import rosbag  # noqa: E402
 from lsq_calib.datasets.folder import load_folder  # noqa: E402
 from lsq_calib.datasets.registry import open_dataset  # noqa: E402
 from lsq_calib.errors import InputError  # noqa: E402
+from lsq_calib.lens import undistort_image  # noqa: E402
 
 T0 = 1_700_000_000.0  # bag stamps are absolute times
 STORAGES = ["ros1", "sqlite3", "mcap"]
@@ -198,7 +200,7 @@ def test_bag_round_trip(scene, tmp_path: Path, storage: str) -> None:
         assert np.array_equal(seq.image(i), scene.image(i))  # pixel-exact
         assert np.array_equal(seq.scan(i), scene.scan(i))  # float32-exact, NaN points dropped
     np.testing.assert_allclose(seq.camera.K, scene.camera.K, rtol=0, atol=1e-12)
-    assert seq.camera.shape == scene.camera.shape and not seq.camera.has_distortion
+    assert seq.camera.shape == scene.camera.shape and seq.lens is None
     np.testing.assert_allclose(seq.timestamps, T0 + np.asarray(scene.timestamps), atol=1e-6)
     # the poses: odometry of base_link, moved to the LiDAR through /tf_static
     assert seq.has_poses and "/odom" in seq.pose_source
@@ -307,28 +309,31 @@ def test_bad_bags(scene, tmp_path: Path) -> None:
         rosbag.extract_bag(no_points, tmp_path / "o3")
 
 
-@pytest.mark.parametrize("model, D, message", [
-    ("equidistant", [0.1, 0.01, 0.0, 0.0], "equidistant \\(fisheye\\)"),
-    ("rational_polynomial", [0.1, 0.01, 0.0, 0.0, 0.0, 0.2, 0.0, 0.0], "k4..k6"),
-    ("kannala_brandt", [0.1], "unknown distortion model 'kannala_brandt'"),
-])
-def test_distortion_models_refused(scene, tmp_path: Path, model: str, D: list[float], message: str) -> None:
-    bag = scene_bag(tmp_path, scene, "sqlite3", model=model, D=D)
-    with pytest.raises(InputError, match=f"/camera/camera_info: .*{message}"):
+def test_unknown_distortion_model_refused(scene, tmp_path: Path) -> None:
+    bag = scene_bag(tmp_path, scene, "sqlite3", model="kannala_brandt", D=[0.1])
+    with pytest.raises(InputError, match="/camera/camera_info: .*unknown distortion model 'kannala_brandt'"):
         rosbag.extract_bag(bag, tmp_path / "out")
 
 
-def test_distortion_models_read(scene) -> None:
+@pytest.mark.parametrize("model, D, n", [
+    ("plumb_bob", [0.1, -0.02, 0.001, 0.002, 0.003], 5),
+    ("rational_polynomial", [0.1, -0.02, 0.001, 0.002, 0.003, 0.0, 0.0, 0.0], 8),
+    ("rational_polynomial", [0.1, -0.02, 0.001, 0.002, 0.003, 0.2, 0.0, 0.0], 8),
+    ("equidistant", [0.02, -0.004, 0.0005, 0.0], 4),
+])
+def test_distortion_models_read(scene, model: str, D: list[float], n: int) -> None:
     ts = _typestore("ros1")
-    D = [0.1, -0.02, 0.001, 0.002, 0.003]
-    cam = rosbag.camera_from_info(_info(ts, T0, scene.camera, "plumb_bob", D), "x")
-    assert cam.distortion == tuple(D)
-    cam = rosbag.camera_from_info(_info(ts, T0, scene.camera, "rational_polynomial", D + [0, 0, 0]), "x")
-    assert cam.distortion == tuple(D)
-    cam = rosbag.camera_from_info(_info(ts, T0, scene.camera, "equidistant", [0, 0, 0, 0]), "x")
-    assert not cam.has_distortion  # all-zero D of any model is a pinhole
-    cam = rosbag.camera_from_info(_info(ts, T0, scene.camera, "plumb_bob", D), "x", rectified=True)
-    assert not cam.has_distortion  # image_rect: P, no distortion
+    lens = rosbag.lens_from_info(_info(ts, T0, scene.camera, model, D), "x")
+    assert lens.has_distortion and lens.coefficients == tuple(D[:n]) and lens.model == model
+
+
+def test_pinhole_camera_infos_read() -> None:
+    ts = _typestore("ros1")
+    cam = Camera(70.0, 70.0, 40.0, 20.0, 80, 40)
+    lens = rosbag.lens_from_info(_info(ts, T0, cam, "equidistant", [0, 0, 0, 0]), "x")
+    assert lens.model == "plumb_bob" and not lens.has_distortion  # all-zero D of any model is a pinhole
+    lens = rosbag.lens_from_info(_info(ts, T0, cam, "plumb_bob", [0.1, 0, 0, 0, 0]), "x", rectified=True)
+    assert not lens.has_distortion  # image_rect: P, no distortion
 
 
 # ------------------------------------------------------------------------------ decoders
@@ -455,16 +460,18 @@ def test_bag_calibrates_as_the_kitti_layout_copy(scene, tmp_path: Path, monkeypa
     np.testing.assert_allclose(from_bag["T_cam_lidar"]["matrix"], from_kitti["T_cam_lidar"]["matrix"], rtol=0, atol=1e-6)
 
 
-def test_plumb_bob_kept_by_convert_refused_by_the_dataset(scene, tmp_path: Path) -> None:
+def test_a_distorted_bag_is_undistorted_as_it_is_read(scene, tmp_path: Path) -> None:
+    """convert keeps the recorded images and the distortion; the dataset undistorts them when read."""
     D = [0.1, -0.02, 0.001, 0.002, 0.003]
     bag = scene_bag(tmp_path, scene, "sqlite3", D=D)
     rosbag.extract_bag(bag, tmp_path / "out")
-    # convert keeps the coefficients (the user undistorts with them); the folder reader refuses them
     assert "0.003" in (tmp_path / "out" / "intrinsics.yaml").read_text()
-    with pytest.raises(InputError, match=r"intrinsics.yaml: distortion .* undistort them first"):
-        load_folder(tmp_path / "out")
-    with pytest.raises(InputError, match=r"/camera/camera_info: the camera has plumb_bob distortion .* needs undistorted"):
-        rosbag.load_rosbag(bag, cache_dir=tmp_path / "cache")
+    from_folder = load_folder(tmp_path / "out")
+    from_bag = rosbag.load_rosbag(bag, cache_dir=tmp_path / "cache")
+    for seq in (from_folder, from_bag):
+        assert seq.lens is not None and seq.lens.coefficients == tuple(D)
+        assert seq.camera == seq.lens.undistorted_camera()
+        assert np.array_equal(seq.image(1), undistort_image(seq.lens, scene.image(1)))
 
 
 def test_poses_cover_part_of_the_bag(scene, tmp_path: Path) -> None:

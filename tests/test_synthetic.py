@@ -134,7 +134,7 @@ def test_no_lidar_point_behind_a_nearer_camera_surface_except_at_edges(small) ->
     root, seq, gt, drive = small
     cam = seq.camera
     baseline = np.linalg.norm(se3_inverse(gt["T_cam_lidar"])[:3, 3])
-    d_cam = np.column_stack([cam.undistort_normalized(cam.pixel_grid()), np.ones(cam.width * cam.height)])
+    d_cam = np.column_stack([cam.normalized(cam.pixel_grid()), np.ones(cam.width * cam.height)])
     d_cam /= np.linalg.norm(d_cam, axis=1, keepdims=True)
     fractions, at_edges = [], []
     for i in range(len(seq)):

@@ -9,6 +9,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import ConfigError, InputError
+from ..lens import Lens, undistort_image
 from .io import read_image, read_point_cloud
 
 
@@ -65,7 +66,10 @@ class Sequence:
     Attributes
     ----------
     name : human-readable name (``"kitti/05"``).
-    camera : intrinsics of the calibrated camera.
+    camera : the pinhole the calibration sees: ``image(i)`` returns images of this camera.
+    lens : the recorded camera when it has distortion or is a fisheye; its images are
+        undistorted onto ``camera`` (:meth:`lsq_calib.lens.Lens.undistorted_camera`) as they are
+        read. ``None``: the files are already pinhole images of ``camera``.
     image_paths, scan_paths : one file per frame.
     timestamps : (N,) seconds.
     T_world_lidar : (N, 4, 4) LiDAR poses, or ``None`` when the dataset has none (run odometry).
@@ -90,6 +94,7 @@ class Sequence:
     frame_ids: np.ndarray | None = None
     scan_reader: Callable[[Path], np.ndarray] = field(default=read_point_cloud, repr=False)
     sweep: SweepModel | None = None
+    lens: Lens | None = None
 
     def __post_init__(self) -> None:
         n = len(self.image_paths)
@@ -102,13 +107,22 @@ class Sequence:
             raise InputError(Path(self.name), f"{len(self.T_world_lidar)} poses but {n} frames")
         if self.frame_ids is None:
             object.__setattr__(self, "frame_ids", np.arange(n))
+        if self.lens is not None and self.lens.undistorted_camera() != self.camera:
+            raise ValueError("Sequence.camera must be lens.undistorted_camera() when a lens is given")
 
     def __len__(self) -> int:
         return len(self.image_paths)
 
+    @property
+    def recorded_shape(self) -> tuple[int, int]:
+        """``(height, width)`` of the image files (the lens's, else the camera's)."""
+        return self.camera.shape if self.lens is None else self.lens.shape
+
     def image(self, i: int) -> np.ndarray:
-        """RGB uint8 image (H, W, 3) of frame ``i``, checked against the camera size."""
-        return read_image(self.image_paths[i], self.camera.shape)
+        """RGB uint8 image (H, W, 3) of frame ``i`` as ``camera`` sees it: the file, checked against
+        the recorded size, and undistorted when the sequence has a ``lens``."""
+        image = read_image(self.image_paths[i], self.recorded_shape)
+        return image if self.lens is None else undistort_image(self.lens, image)
 
     def scan(self, i: int) -> np.ndarray:
         """(M, 4) float32 scan of frame ``i`` in the LiDAR frame: x, y, z (m), intensity."""

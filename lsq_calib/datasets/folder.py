@@ -17,14 +17,15 @@ Format
       extrinsic_gt.yaml       optional: known ground truth T_cam_lidar (same forms)
 
 Frames are paired by **sorted file name**: the k-th image with the k-th scan (names need not
-match), and the two counts must agree. Images must be undistorted (the calibration models a
-pinhole without distortion or skew); every image must have the size given in the intrinsics.
+match), and the two counts must agree. Every image must have the size given in the intrinsics.
 
-``intrinsics.*`` (read by :meth:`lsq_calib.camera.Camera.from_file`) is a mapping with
-``width``, ``height`` (pixels) and either ``K`` (3x3, nested or 9 numbers; no skew, last row
-``0 0 1``) or ``fx, fy, cx, cy``. A ``distortion`` entry is accepted only when all its
-coefficients are zero: for a lens with distortion, undistort the images first (e.g.
-``cv2.undistort``) and give the undistorted camera's intrinsics, else the file is refused::
+``intrinsics.*`` (read by :func:`lsq_calib.lens.read_lens`) is a mapping with ``width``,
+``height`` (pixels) and either ``K`` (3x3, nested or 9 numbers; no skew, last row ``0 0 1``) or
+``fx, fy, cx, cy``. Images with lens distortion are undistorted as they are read
+(:mod:`lsq_calib.lens`): give ``distortion`` (OpenCV order) and, unless it is radial-tangential,
+``distortion_model``: ``plumb_bob`` (``k1, k2, p1, p2[, k3]``), ``rational_polynomial`` (8
+coefficients) or ``equidistant`` (fisheye ``k1..k4``); ``undistorted_fov_deg`` (default 120)
+caps the undistorted pinhole's horizontal field of view::
 
     width: 1242
     height: 375
@@ -32,6 +33,8 @@ coefficients are zero: for a lens with distortion, undistort the images first (e
     fy: 721.5377
     cx: 609.5593
     cy: 172.854
+    # distortion_model: equidistant
+    # distortion: [0.02, -0.005, 0.001, 0.0]
 
 ``extrinsic_*`` files hold ``T_cam_lidar`` (maps LiDAR points into the camera frame: x right, y
 down, z forward; metres) as a 4x4 matrix, written as any of
@@ -54,8 +57,8 @@ from typing import Any
 
 import numpy as np
 
-from ..camera import Camera
 from ..errors import InputError
+from ..lens import read_lens
 from .base import Sequence
 from .io import read_point_cloud, read_poses_txt, read_text_file, require_rigid
 from .kitti import IMAGE_SUFFIXES, list_files, read_timestamps
@@ -156,7 +159,8 @@ def load_folder(path: str | Path, frames: slice | str | None = None) -> Sequence
     intr_path = _find_one(folder, "intrinsics", (".yaml", ".yml", ".json"))
     if intr_path is None:
         raise InputError(folder / "intrinsics.yaml", f"intrinsics file not found (intrinsics.yaml, .yml or .json); {_LAYOUT_HINT}")
-    cam = Camera.from_file(intr_path)
+    lens = read_lens(intr_path)
+    cam = lens.undistorted_camera()
 
     image_paths = list_files(folder / "images", IMAGE_SUFFIXES, "image")
     scan_paths = list_files(folder / "scans", SCAN_SUFFIXES, "scan")
@@ -190,8 +194,10 @@ def load_folder(path: str | Path, frames: slice | str | None = None) -> Sequence
         T_cam_lidar_init=extrinsics["init"],
         frame_ids=np.arange(n),
         scan_reader=read_point_cloud,
+        lens=lens if lens.has_distortion else None,
     )
     if frames is not None:
         sequence = sequence.select(frames)
-    log.info("folder %s: %d frames, %dx%d, poses: %s", folder, len(sequence), cam.width, cam.height, pose_source)
+    log.info("folder %s: %d frames, %dx%d, poses: %s%s", folder, len(sequence), lens.width, lens.height, pose_source,
+             f"; {lens.model} lens undistorted to fx {cam.fx:.1f}" if lens.has_distortion else "")
     return sequence

@@ -11,7 +11,8 @@ What is read
   datatype and offset, ``point_step``, ``row_step`` and ``is_bigendian`` are honoured; points
   with a NaN or infinite coordinate are dropped;
 * the intrinsics from ``sensor_msgs/CameraInfo`` (its first message) or an intrinsics file
-  (:meth:`lsq_calib.camera.Camera.from_file`); see :func:`camera_from_info` for distortion;
+  (:func:`lsq_calib.lens.read_lens`), with its distortion model (:func:`lens_from_info`); a
+  distorted or fisheye camera's images are undistorted as they are read (:mod:`lsq_calib.lens`);
 * optional LiDAR poses from a ``nav_msgs/Odometry`` topic or ``/tf`` (:func:`_read_poses`),
   interpolated to the scan stamps (linear in position, slerp in rotation); without them the
   pipeline runs its LiDAR odometry;
@@ -52,8 +53,8 @@ from typing import Any
 
 import numpy as np
 
-from ..camera import Camera
 from ..errors import ConfigError, InputError
+from ..lens import MODEL_COEFFICIENTS, Lens, lens_to_dict, read_lens
 
 log = logging.getLogger(__name__)
 
@@ -335,18 +336,14 @@ def decode_pointcloud2(msg: Any, where: str, stamp: float | None = None) -> tupl
     return points, times
 
 
-def camera_from_info(msg: Any, where: str, rectified: bool = False) -> Camera:
-    """The :class:`~lsq_calib.camera.Camera` of a ``sensor_msgs/CameraInfo``.
+def lens_from_info(msg: Any, where: str, rectified: bool = False) -> Lens:
+    """The :class:`~lsq_calib.lens.Lens` of a ``sensor_msgs/CameraInfo``.
 
-    ``rectified`` (:func:`is_rectified_topic`): the images are already rectified, so
-    the intrinsics are ``P[:, :3]`` and there is no distortion. Otherwise ``K`` and ``D``:
-
-    * ``D`` all zero (or empty), any model: no distortion;
-    * ``plumb_bob``, or ``rational_polynomial`` with ``k4 = k5 = k6 = 0``: the camera carries
-      ``(k1, k2, p1, p2, k3)``, which the camera model represents; the calibration itself, as
-      for the folder format, then refuses to run on distorted images (undistort them first);
-    * ``rational_polynomial`` with ``k4..k6``, ``equidistant`` (fisheye), or another model with
-      non-zero ``D``: :class:`InputError`, the camera model cannot represent it.
+    ``rectified`` (:func:`is_rectified_topic`): the images are already rectified, so the
+    intrinsics are ``P[:, :3]`` and there is no distortion. Otherwise ``K``, ``D`` and
+    ``distortion_model``: ``plumb_bob``, ``rational_polynomial`` or ``equidistant``
+    (:mod:`lsq_calib.lens`; a ``D`` of zeros is a pinhole whatever the model). Another model, or
+    a ``D`` of the wrong length, is an :class:`InputError`.
     """
     K = np.asarray(_field(msg, "k", "K"), dtype=float).ravel()
     P = np.asarray(_field(msg, "p", "P"), dtype=float).ravel()
@@ -356,29 +353,17 @@ def camera_from_info(msg: Any, where: str, rectified: bool = False) -> Camera:
     if rectified:
         if P.size != 12 or P[0] == 0:
             raise InputError(where, "CameraInfo of a rectified image topic has no projection matrix P")
-        return _checked_camera(Camera.from_K(P.reshape(3, 4)[:, :3], width, height), where)
+        return Lens.from_K(P.reshape(3, 4)[:, :3], width, height, source=where)
     if K.size != 9 or K[0] == 0:
         raise InputError(where, "CameraInfo has no intrinsic matrix K (all zero: an uncalibrated camera)")
     if D.size == 0 or not np.any(D):
-        return _checked_camera(Camera.from_K(K.reshape(3, 3), width, height), where)
-    if model == "plumb_bob" or (model == "rational_polynomial" and not np.any(D[5:])):
-        return _checked_camera(Camera.from_K(K.reshape(3, 3), width, height, D[:5]), where)
-    if model == "rational_polynomial":
-        raise InputError(where, f"CameraInfo distortion rational_polynomial with k4..k6 = {D[5:8].tolist()}: the "
-                         "camera model holds only k1, k2, p1, p2, k3; undistort the images first")
-    if model == "equidistant":
-        raise InputError(where, "CameraInfo distortion equidistant (fisheye): the camera model is a pinhole "
-                         "with radial-tangential distortion; undistort the images first")
-    raise InputError(where, f"CameraInfo has the unknown distortion model '{model}' "
-                     "(known: plumb_bob, rational_polynomial, equidistant)")
+        return Lens.from_K(K.reshape(3, 3), width, height, source=where)
+    if model not in MODEL_COEFFICIENTS:
+        raise InputError(where, f"CameraInfo has the unknown distortion model '{model}' "
+                         f"(known: {', '.join(MODEL_COEFFICIENTS)})")
+    return Lens.from_K(K.reshape(3, 3), width, height, model, D, source=where)
 
 
-def _checked_camera(cam: Camera, where: str) -> Camera:
-    cam.validate(where)
-    return cam
-
-
-# ------------------------------------------------------------------------------ transforms
 def transform_from(translation: Any, rotation: Any) -> np.ndarray:
     """4x4 from a ``geometry_msgs`` translation / position (x, y, z) and quaternion (x, y, z, w)."""
     from scipy.spatial.transform import Rotation
@@ -725,10 +710,10 @@ def _info_topic_name(bag: _Bag, image_topic: str) -> str | None:
     return None
 
 
-def _bag_camera(bag: _Bag, image_topic: str, options: BagOptions) -> tuple[Camera, str | None]:
-    """The camera and its CameraInfo distortion model (``None`` from an intrinsics file)."""
+def _bag_camera(bag: _Bag, image_topic: str, options: BagOptions) -> tuple[Lens, str | None]:
+    """The recorded camera and its CameraInfo distortion model (``None`` from an intrinsics file)."""
     if options.intrinsics is not None:
-        return Camera.from_file(options.intrinsics), None
+        return read_lens(options.intrinsics), None
     if options.info_topic is not None:
         topic = choose_topic(bag.path, bag.topics, (INFO_TYPE,), options.info_topic, "camera info", "--info-topic")
     else:
@@ -742,7 +727,7 @@ def _bag_camera(bag: _Bag, image_topic: str, options: BagOptions) -> tuple[Camer
     msg = next(bag.messages(topic), None)
     if msg is None:
         raise InputError(bag.path, f"{topic}: no CameraInfo message")
-    return camera_from_info(msg, f"{bag.path}: {topic}", rectified=is_rectified_topic(image_topic)), str(msg.distortion_model)
+    return lens_from_info(msg, f"{bag.path}: {topic}", rectified=is_rectified_topic(image_topic)), str(msg.distortion_model)
 
 
 def is_rectified_topic(topic: str) -> bool:
@@ -751,13 +736,10 @@ def is_rectified_topic(topic: str) -> bool:
     return any(part.startswith("image_rect") for part in topic.split("/"))
 
 
-def _write_intrinsics(path: Path, cam: Camera) -> None:
+def _write_intrinsics(path: Path, lens: Lens) -> None:
     import yaml
 
-    data: dict[str, Any] = {"width": cam.width, "height": cam.height, "fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy}
-    if cam.has_distortion:
-        data["distortion"] = [float(d) for d in cam.distortion]
-    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    path.write_text(yaml.safe_dump(lens_to_dict(lens), sort_keys=False))
 
 
 def _write_matrix(path: Path, T: np.ndarray, comment: str) -> None:
@@ -832,8 +814,8 @@ def load_rosbag(bag: str | Path, options: BagOptions = BagOptions(), frames: sli
     sequence is named ``rosbag/<bag name>``; its poses, when a poses topic is given, come from
     it; ``T_cam_lidar_init`` from ``/tf_static`` when it relates the two frames.
 
-    Raises :class:`InputError` as :func:`extract_bag` does, and for a camera with distortion
-    (the calibration takes undistorted images only; :func:`extract_bag` writes them anyway).
+    Raises :class:`InputError` as :func:`extract_bag` does. A distorted camera's frames are
+    stored as recorded (with the distortion in ``intrinsics.yaml``) and undistorted as read.
     """
     # the folder reader and the adaptors it imports are not type-checked yet (setup.cfg [mypy]):
     # imported by name, so that checking this module does not check them
@@ -848,16 +830,6 @@ def load_rosbag(bag: str | Path, options: BagOptions = BagOptions(), frames: sli
         manifest = _extract_into_cache(bag, folder, options)
     if any(manifest["dropped"].values()):
         log.warning("bag %s: %d frames; dropped %s", bag, manifest["frames"], describe_dropped(manifest))
-    import yaml
-
-    distortion = [float(d) for d in (yaml.safe_load((folder / "intrinsics.yaml").read_text()) or {}).get("distortion") or []]
-    if any(distortion):
-        # the renderer takes undistorted pinholes only (lsq_calib.projection), and the folder
-        # reader refuses distortion: say so in the bag's terms, before the odometry runs
-        raise InputError(bag, f"{manifest['intrinsics']}: the camera has {manifest.get('distortion_model') or 'plumb_bob'} "
-                         f"distortion {distortion} and the calibration needs undistorted images: "
-                         "use a rectified image topic (image_rect...) or undistort them (lsq-calib convert writes the "
-                         "frames with the distortion in intrinsics.yaml)")
     sequence = load_folder(folder)
     sequence = replace(sequence, name=f"rosbag/{bag.name}", pose_source=manifest["pose_source"])
     if frames is not None:

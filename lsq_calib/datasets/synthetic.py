@@ -29,7 +29,8 @@ frame. Intrinsics are KITTI's rectified ``K`` (1242 x 375), scaled by ``image_sc
 
 Simplifications (say them when results are compared with real data): the LiDAR fires all its
 rays at the frame instant (no rolling sweep, i.e. perfectly de-skewed), the camera is a global
-shutter exposed at the same instant, there is no lens distortion and no ego-car body.
+shutter exposed at the same instant, there is no ego-car body, and no lens distortion unless the
+config asks for the ``fisheye`` lens.
 
 Ground truth of moving objects
 ------------------------------
@@ -56,6 +57,7 @@ import numpy as np
 from ..camera import Camera
 from ..errors import ConfigError, InputError
 from ..geometry import is_rigid, se3_inverse
+from ..lens import Lens, lens_to_dict
 from .base import Sequence
 from .io import write_poses_txt
 from .synthetic_scene import (
@@ -136,6 +138,10 @@ class SyntheticConfig:
         knots (times in s, strictly increasing) and held before the first and after the last; a
         factor of 0 between two knots is a stop (identical poses; the body sway follows the
         distance driven, so it pauses too). Empty (default): constant ``speed_mps``.
+    lens : ``"pinhole"`` (KITTI's camera 2) or ``"fisheye"``: an equidistant (Kannala-Brandt)
+        lens with a 180 deg horizontal field of view over ``1242 * image_scale`` x half that
+        pixels (:data:`FISHEYE_COEFFICIENTS`), centred, at camera 2's pose; the sequence then
+        undistorts its images to a 120 deg pinhole as it reads them (:mod:`lsq_calib.lens`).
     traffic : extra moving vehicles, ``"none"`` or ``"crawl"`` (stop-and-go city traffic, see
         :func:`traffic_vehicles`: a 10 m box truck alongside the ego in the adjacent (left) lane
         that stops and starts, a faster car ahead in that lane, and a car crossing the road ahead
@@ -168,6 +174,7 @@ class SyntheticConfig:
     noise_seed: int | None = None
     speed_profile: tuple[tuple[float, float], ...] = ()
     traffic: str = "none"
+    lens: str = "pinhole"
 
     def __post_init__(self) -> None:
         def need(ok: bool, what: str) -> None:
@@ -203,6 +210,7 @@ class SyntheticConfig:
             object.__setattr__(self, "speed_profile", validate_speed_profile(self.speed_profile))
         except ValueError as exc:
             raise ConfigError(f"SyntheticConfig: speed_profile: {exc}") from None
+        need(self.lens in LENS_KINDS, f"lens must be one of {', '.join(LENS_KINDS)}, got '{self.lens}'")
         need(self.traffic in TRAFFIC_KINDS, f"traffic must be one of {', '.join(TRAFFIC_KINDS)}, got '{self.traffic}'")
 
     @property
@@ -238,10 +246,14 @@ class SyntheticConfig:
 
 
 TRAFFIC_KINDS = ("none", "crawl")
+LENS_KINDS = ("pinhole", "fisheye")
+
+#: the ``fisheye`` lens's equidistant coefficients k1..k4 (a mild Kannala-Brandt lens)
+FISHEYE_COEFFICIENTS = (0.02, -0.004, 0.0005, 0.0)
 
 #: Fields added while GENERATOR_VERSION stayed "2", with their defaults: left out of the hash and of
 #: ``ground_truth.json`` at these values, so that existing cache keys and files do not change.
-_LATE_FIELDS: dict[str, object] = {"speed_profile": (), "traffic": "none"}
+_LATE_FIELDS: dict[str, object] = {"speed_profile": (), "traffic": "none", "lens": "pinhole"}
 
 
 #: Ready-made hard and easy cases; ``replace(PRESETS[name], seed=...)`` for variations.
@@ -263,6 +275,8 @@ PRESETS: dict[str, SyntheticConfig] = {
     # 1 m per frame on a straight street (parked cars, poles, facades): large steps between frames,
     # no turning (only the default body sway rotates the rig)
     "straight_fast": SyntheticConfig(speed_mps=10.0, trajectory="straight"),
+    # the default street seen through a 180 deg fisheye (undistorted to a 120 deg pinhole when read)
+    "fisheye": SyntheticConfig(lens="fisheye"),
 }
 
 
@@ -292,7 +306,9 @@ class Rig:
 
     Attributes
     ----------
-    camera : intrinsics of camera 2 (KITTI K scaled by ``image_scale``).
+    camera : the pinhole the sequence's images show (KITTI K scaled by ``image_scale``; with a
+        fisheye ``lens``, its undistorted pinhole).
+    lens : the lens the images are rendered through (a pinhole lens without distortion, or the fisheye).
     T_cam_lidar : (4, 4) the ground truth, ``[I | t2] @ Tr``.
     Tr : (4, 4) ``T_cam0_lidar`` as written to ``calib.txt``.
     projections : ``P0..P3`` (3, 4) as written to ``calib.txt``.
@@ -302,13 +318,18 @@ class Rig:
     T_cam_lidar: np.ndarray
     Tr: np.ndarray
     projections: dict[int, np.ndarray]
+    lens: Lens
 
 
 def make_rig(config: SyntheticConfig) -> Rig:
     """The KITTI-like rig of ``config`` (or its custom ``T_cam_lidar``), exactly as the files store it."""
     width, height = KITTI_IMAGE_SIZE
     camera = Camera.from_K(KITTI_K, width, height).scaled(config.image_scale)
-    K = camera.K
+    lens = Lens.from_K(camera.K, camera.width, camera.height)
+    if config.lens == "fisheye":
+        lens = fisheye_lens(camera.width)
+        camera = lens.undistorted_camera()
+    K = lens.K
     t_cams = {i: np.linalg.solve(KITTI_K, col) for i, col in KITTI_P_COLUMN4.items()}
     t_cams = {i: _roundtrip(t) for i, t in t_cams.items()}
     cam2_from_cam0 = np.eye(4)
@@ -324,7 +345,20 @@ def make_rig(config: SyntheticConfig) -> Rig:
     # the truth as a reader computes it from the written numbers: [I | inv(K2) P2[:, 3]] @ Tr
     T_cam2_cam0 = np.eye(4)
     T_cam2_cam0[:3, 3] = np.linalg.solve(projections[2][:, :3], projections[2][:, 3])
-    return Rig(camera=camera, T_cam_lidar=T_cam2_cam0 @ Tr, Tr=Tr, projections=projections)
+    return Rig(camera=camera, T_cam_lidar=T_cam2_cam0 @ Tr, Tr=Tr, projections=projections, lens=lens)
+
+
+def fisheye_lens(width: int) -> Lens:
+    """The ``fisheye`` preset's lens: ``width`` x ``width // 2`` pixels, centred, equidistant with
+    :data:`FISHEYE_COEFFICIENTS` and a focal length that puts 90 deg off axis at the left and right
+    edges (a 180 deg horizontal field of view)."""
+    height = width // 2
+    theta = np.pi / 2
+    k = FISHEYE_COEFFICIENTS
+    radius = theta * (1 + k[0] * theta**2 + k[1] * theta**4 + k[2] * theta**6 + k[3] * theta**8)
+    f = _roundtrip(np.array([(width / 2) / radius]))[0]
+    K = np.array([[f, 0.0, (width - 1) / 2], [0.0, f, (height - 1) / 2], [0.0, 0.0, 1.0]])
+    return Lens.from_K(K, width, height, "equidistant", k)
 
 
 # --------------------------------------------------------------------------------------- motion
@@ -459,15 +493,14 @@ def lidar_directions(config: SyntheticConfig) -> np.ndarray:
     return np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], axis=-1).reshape(-1, 3)
 
 
-def camera_directions(camera: Camera, supersample: int) -> np.ndarray:
-    """Unit ray directions (H * W * k * k, 3) in the camera frame, pixel-major, k x k sub-pixel grid."""
+def camera_directions(lens: Lens, supersample: int) -> np.ndarray:
+    """Unit ray directions (H * W * k * k, 3) in the camera frame of ``lens``'s pixels, pixel-major,
+    k x k sub-pixel grid."""
     k = supersample
     offsets = (np.arange(k) + 0.5) / k - 0.5
-    v, u, dv, du = np.meshgrid(np.arange(camera.height), np.arange(camera.width), offsets, offsets, indexing="ij")
+    v, u, dv, du = np.meshgrid(np.arange(lens.height), np.arange(lens.width), offsets, offsets, indexing="ij")
     uv = np.stack([(u + du).ravel(), (v + dv).ravel()], axis=1).astype(float)
-    xy = camera.undistort_normalized(uv)
-    d = np.column_stack([xy, np.ones(len(xy))])
-    return d / np.linalg.norm(d, axis=1, keepdims=True)
+    return lens.rays(uv)
 
 
 def rotate(R_a_b: np.ndarray, v_b: np.ndarray) -> np.ndarray:
@@ -540,13 +573,14 @@ class SyntheticDrive:
     def camera_rays(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """World origin (3,) and unit directions (H * W * k * k, 3) of frame ``i``'s camera rays."""
         if self._cam_dirs is None:
-            self._cam_dirs = camera_directions(self.rig.camera, self.config.supersample)
+            self._cam_dirs = camera_directions(self.rig.lens, self.config.supersample)
         T = self.T_world_cam[i]
         return T[:3, 3].copy(), rotate(T[:3, :3], self._cam_dirs)
 
     def render_radiance(self, i: int) -> np.ndarray:
-        """Noise-free radiance image (H, W, 3) float32 in [0, 1] of frame ``i`` (box-filtered sub-pixels)."""
-        cam = self.rig.camera
+        """Noise-free radiance image (H, W, 3) float32 in [0, 1] of frame ``i`` (box-filtered sub-pixels),
+        as the rig's lens records it."""
+        cam = self.rig.lens
         origin, d_world = self.camera_rays(i)
         hits = self.world.cast(origin, d_world, self.timestamps[i])
         rad = self.world.radiance(hits, d_world)
@@ -626,7 +660,7 @@ def generate_synthetic(config: SyntheticConfig, out_dir: str | Path) -> Path:
             np.save(seq / DYNAMIC_DIR / f"{i:06d}.npy", body)
         _write_png(seq / "image_2" / f"{i:06d}.png", drive.render_image(i))
         n_points.append(len(scan))
-    cam = drive.rig.camera
+    cam = drive.rig.lens
     truth = {
         "generator": "lsq_calib.datasets.synthetic",
         "generator_version": GENERATOR_VERSION,
@@ -643,6 +677,8 @@ def generate_synthetic(config: SyntheticConfig, out_dir: str | Path) -> Path:
         "moving_cars_s0_d_speed": [list(s) for s in moving_car_specs(config)],
         "points_per_scan": n_points,
     }
+    if drive.rig.lens.has_distortion:
+        truth["lens"] = lens_to_dict(drive.rig.lens)
     if config.traffic != "none":  # (only for the newer configs: older datasets' files stay as they were)
         truth["moving_bodies"] = [
             {"kind": b.kind, "s0": b.s0, "d0": b.d, "speed_mps": b.speed, "heading_rad": b.heading,
@@ -803,5 +839,8 @@ def load_synthetic(
 
     root = default_synthetic_dataset(cache_dir, config)
     seq = load_kitti_odometry(root, SEQUENCE, camera="cam2", frames=frames)
+    rig = make_rig(config)
+    lens = rig.lens if rig.lens.has_distortion else None  # KITTI's layout holds no distortion
     return replace(seq, name=f"synthetic/{config.hash()}",  # scans cast at one instant: no sweep
-                   pose_source=f"synthetic ground truth ({seq.pose_source})", sweep=None)
+                   pose_source=f"synthetic ground truth ({seq.pose_source})", sweep=None,
+                   camera=rig.camera if lens is not None else seq.camera, lens=lens)

@@ -235,8 +235,6 @@ class RenderedResidual:
         T_world_lidar = np.asarray(T_world_lidar, dtype=float)
         if T_world_lidar.ndim != 3 or T_world_lidar.shape[1:] != (4, 4):
             raise ConfigError(f"T_world_lidar must be (N, 4, 4), got {T_world_lidar.shape}")
-        if camera.has_distortion:
-            raise ConfigError("residual blocks need an undistorted camera (the renderer is a pinhole)")
         samples = list(samples)
         if not samples:
             raise ConfigError("a residual block needs at least one set of frame samples")

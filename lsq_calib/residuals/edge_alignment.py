@@ -68,8 +68,6 @@ class EdgeAlignmentResidual:
     parameter_names: tuple[str, ...] = (EXTRINSIC,)
 
     def __init__(self, camera: Camera, frames: Sequence[EdgeFrame], max_px: float, group_cell_m: float = 2.0) -> None:
-        if camera.has_distortion:
-            raise ConfigError("residual blocks need an undistorted camera")
         if not frames or sum(len(f.points_lidar) for f in frames) == 0:
             raise ConfigError("edge alignment needs at least one LiDAR edge point")
         for f in frames:

@@ -81,8 +81,6 @@ class PhotoConsistencyResidual:
             raise ConfigError(f"T_world_lidar must be (N, 4, 4), got {T_world_lidar.shape}")
         if template.n_channels != 1:
             raise ConfigError(f"photo-consistency needs a one-channel (grayscale) proxy, got {template.n_channels}")
-        if camera.has_distortion:
-            raise ConfigError("residual blocks need an undistorted camera")
         if len(observations) == 0:
             raise ConfigError("photo-consistency needs at least one observation")
         if not group_cell_m > 0:
