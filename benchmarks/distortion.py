@@ -37,7 +37,7 @@ from lsq_calib.camera import Camera
 from lsq_calib.datasets.io import read_key_value_file, require_matrix, write_poses_txt
 from lsq_calib.datasets.registry import open_dataset
 from lsq_calib.eval import EvalConfig, run_eval
-from lsq_calib.lens import Lens, distort_image, lens_to_dict, undistort_image
+from lsq_calib.lens import Lens, distort_image, lens_to_dict, lens_within, undistort_image
 from lsq_calib.odometry import OdometryConfig, cached_lidar_poses
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -45,31 +45,10 @@ DEFAULT_KITTI = os.environ.get("LSQ_CALIB_KITTI_SAMPLE", str(SHARED / "kitti_raw
 
 
 def kitti_lens(sample: Path, camera: Camera) -> Lens:
-    """``D_02`` on the rectified ``camera``, focal lengths scaled by the smallest factor (to 1e-4)
-    for which every pixel of the recorded image looks inside the rectified view."""
+    """``D_02`` on the rectified ``camera``, zoomed until every recorded pixel sees inside its view."""
     calib = sample / "raw_calib" / "calib_cam_to_cam.txt"
     D = require_matrix(read_key_value_file(calib), "D_02", (5,), calib)
-    low, high = 1.0, 3.0
-    grid = np.stack(np.meshgrid(np.arange(camera.width, dtype=float), np.arange(camera.height, dtype=float)), -1)
-    grid = grid.reshape(-1, 2)
-    border = grid[(grid[:, 0] == 0) | (grid[:, 0] == camera.width - 1) | (grid[:, 1] == 0)
-                  | (grid[:, 1] == camera.height - 1)]
-
-    def inside(scale: float) -> bool:
-        K = camera.K.copy()
-        K[0, 0] *= scale
-        K[1, 1] *= scale
-        lens = Lens.from_K(K, camera.width, camera.height, "plumb_bob", D)
-        uv, _ = camera.project(lens.rays(border))
-        return bool(camera.in_image(uv).all())
-
-    while high - low > 1e-4:
-        mid = 0.5 * (low + high)
-        low, high = (low, mid) if inside(mid) else (mid, high)
-    K = camera.K.copy()
-    K[0, 0] *= high
-    K[1, 1] *= high
-    return Lens.from_K(K, camera.width, camera.height, "plumb_bob", D)
+    return lens_within(camera, "plumb_bob", D)
 
 
 def edge_shift_px(a: np.ndarray, b: np.ndarray) -> float:

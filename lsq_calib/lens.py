@@ -293,6 +293,37 @@ def distort_image(lens: Lens, image: np.ndarray, camera: Camera) -> np.ndarray:
     return cv2.remap(image, uv[..., 0], uv[..., 1], interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
 
 
+def lens_within(camera: Camera, model: str, coefficients, tolerance: float = 1e-4) -> Lens:
+    """A lens of ``model`` and ``coefficients`` on ``camera``'s size and principal point whose
+    every pixel looks inside ``camera``'s view: ``camera``'s focal lengths scaled by the smallest
+    factor (to ``tolerance``) that allows it. For re-distorting pinhole images (:func:`distort_image`)
+    without blank pixels: tests, and the benchmark on real rectified data."""
+    u, v = np.arange(camera.width, dtype=float), np.arange(camera.height, dtype=float)
+    border = np.concatenate([np.column_stack([u, np.zeros_like(u)]), np.column_stack([u, np.full_like(u, camera.height - 1)]),
+                             np.column_stack([np.zeros_like(v), v]), np.column_stack([np.full_like(v, camera.width - 1), v])])
+
+    def lens(scale: float) -> Lens:
+        K = camera.K
+        K[0, 0], K[1, 1] = K[0, 0] * scale, K[1, 1] * scale
+        return Lens.from_K(K, camera.width, camera.height, model, coefficients)
+
+    def inside(scale: float) -> bool:
+        rays = lens(scale).rays(border)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv, _ = camera.project(np.where(rays[:, 2:3] > 1e-6, rays, np.nan))
+        return bool(camera.in_image(uv).all())
+
+    low, high = 1e-3, 1.0
+    while not inside(high):
+        low, high = high, high * 2.0
+        if high > 1e3:
+            raise ValueError(f"no {model} lens with {coefficients} sees inside the camera")
+    while high - low > tolerance:
+        mid = 0.5 * (low + high)
+        low, high = (low, mid) if inside(mid) else (mid, high)
+    return lens(high)
+
+
 # --------------------------------------------------------------------------------------- files
 def read_lens(path: str | Path) -> Lens:
     """The lens of a JSON or YAML intrinsics file.

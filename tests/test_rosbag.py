@@ -20,6 +20,7 @@ from lsq_calib.camera import Camera  # noqa: E402
 from lsq_calib.cli import main as cli_main  # noqa: E402
 from lsq_calib.datasets import rosbag  # noqa: E402
 from lsq_calib.datasets.folder import load_folder  # noqa: E402
+from lsq_calib.datasets.io import read_image  # noqa: E402
 from lsq_calib.datasets.registry import open_dataset  # noqa: E402
 from lsq_calib.errors import InputError  # noqa: E402
 from lsq_calib.lens import undistort_image  # noqa: E402
@@ -501,3 +502,48 @@ def test_poses_from_tf(scene, tmp_path: Path) -> None:
     manifest = rosbag.extract_bag(bag, tmp_path / "out", rosbag.BagOptions(poses_topic="/tf"))
     assert "tf odom -> base_link via /tf_static base_link -> lidar" in manifest["pose_source"]
     np.testing.assert_allclose(load_folder(tmp_path / "out").T_world_lidar, scene.T_world_lidar, atol=1e-9)
+
+
+class _AsRecorded:
+    """A sequence with a lens, its frames as the files hold them (before the reader undistorts them)."""
+
+    def __init__(self, seq: Any) -> None:
+        self._seq, self.camera = seq, seq.lens
+        self.timestamps, self.T_cam_lidar_gt, self.T_world_lidar = seq.timestamps, seq.T_cam_lidar_gt, seq.T_world_lidar
+
+    def __len__(self) -> int:
+        return len(self._seq)
+
+    def scan(self, i: int) -> np.ndarray:
+        return self._seq.scan(i)
+
+    def image(self, i: int) -> np.ndarray:
+        return read_image(self._seq.image_paths[i], self.camera.shape)
+
+
+@pytest.mark.slow
+def test_a_fisheye_jpeg_bag_calibrates(tmp_path: Path) -> None:
+    """Issue 19's fisheye target through a bag: the synthetic ``fisheye`` preset (180 deg,
+    equidistant) as JPEG CompressedImages in a ROS 2 mcap bag with its CameraInfo and odometry,
+    from a 2 deg / 0.2 m start, ends `calibrated` within 0.15 deg / 3 cm (about 4 min alone).
+    Measured 2026-12-17 from the PNG dataset: 0.093 deg / 0.9 cm."""
+    from lsq_calib import calibrate as C
+    from lsq_calib.datasets.synthetic import PRESETS, load_synthetic
+    from lsq_calib.metrics import perturb_extrinsic
+    from lsq_calib.verdict import StartUncertainty
+
+    fisheye = load_synthetic(PRESETS["fisheye"])
+    assert fisheye.lens is not None and fisheye.lens.is_fisheye
+    bag = scene_bag(tmp_path, _AsRecorded(fisheye), "mcap", odometry=True, compressed="jpg",
+                    model="equidistant", D=list(fisheye.lens.coefficients))
+    seq = rosbag.load_rosbag(bag, rosbag.BagOptions(poses_topic="/odom"), cache_dir=tmp_path / "cache")
+    assert seq.lens == fisheye.lens and seq.camera == fisheye.camera and len(seq) == len(fisheye)
+    gt = fisheye.T_cam_lidar_gt
+    T_init = perturb_extrinsic(gt, 2.0, 0.2, np.random.default_rng(0))
+    res = C.calibrate(seq, C.CalibrationConfig(), T_init, start_uncertainty=StartUncertainty(2.0, 0.2))
+    from lsq_calib.metrics import calibration_error
+
+    err = calibration_error(res.T_cam_lidar, gt)
+    print(f"fisheye bag: {res.status}, E_r {err.rotation_deg:.3f} deg, E_t {err.translation_m:.4f} m, "
+          f"{res.timings_s['total']:.0f} s")
+    assert res.status == "calibrated" and err.rotation_deg <= 0.15 and err.translation_m <= 0.03
