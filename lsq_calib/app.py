@@ -146,7 +146,7 @@ def open_sequence(kind: str, *, synthetic: SyntheticConfig | None = None, root: 
     if kind == "synthetic":
         from .datasets.synthetic import PRESETS, load_synthetic
 
-        sequence = load_synthetic(PRESETS["default"] if synthetic is None else synthetic, frames=frames)
+        sequence = load_synthetic(PRESETS["default"] if synthetic is None else synthetic, frames=frames, camera=camera)
     else:
         from .datasets.registry import open_dataset
 

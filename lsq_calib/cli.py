@@ -71,8 +71,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "may be left out when the root holds one drive")
     p.add_argument("--path", type=Path, default=None, help="folder of a KITTI raw drive or of the generic format, or a ROS bag (.bag file or ROS 2 bag folder)")
     p.add_argument("--frames", default=None, help="frame selection start:stop:step, e.g. 0:40:1 (default: all)")
-    p.add_argument("--camera", default=None, choices=["cam0", "cam1", "cam2", "cam3"],
-                   help="camera to calibrate: KITTI cam2 (default) or cam3; KITTI-360 cam0 (default, left) or cam1")
+    p.add_argument("--camera", default=None, type=_camera_list,
+                   help="camera to calibrate: KITTI cam2 (default) or cam3; KITTI-360 cam0 (default, left) or cam1; "
+                   "several, comma-separated (cam2,cam3), calibrate each around the one LiDAR and compare them "
+                   "(OUT/<camera>/ and OUT/rig.json)")
     p.add_argument("--init", default="auto", help=INIT_HELP)
     p.add_argument("--init-uncertainty", default=None, metavar="DEG,M",
                    help="how far the start may be from the truth; a stage that takes the extrinsic farther is "
@@ -107,6 +109,22 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_bag_options(p)
     return p
+
+
+#: camera names --camera takes (one, or several comma-separated)
+CAMERA_NAMES = ("cam0", "cam1", "cam2", "cam3")
+
+
+def _camera_list(text: str) -> str:
+    """``--camera`` value: one name of :data:`CAMERA_NAMES` or several, comma-separated, none twice."""
+    names = [part.strip() for part in text.split(",")]
+    bad = [n for n in names if n not in CAMERA_NAMES]
+    if bad:
+        raise argparse.ArgumentTypeError(f"unknown camera '{bad[0]}' (choose from {', '.join(CAMERA_NAMES)}, "
+                                         "or several comma-separated)")
+    if len(set(names)) != len(names):
+        raise argparse.ArgumentTypeError(f"'{text}' names a camera twice")
+    return ",".join(names)
 
 
 def _run_eval(argv: list[str]) -> int:
@@ -200,7 +218,16 @@ def _main(args: argparse.Namespace, show_progress: bool) -> int:
             file=sys.stderr,
         )
     try:
-        summary = run(run_config_from_args(args), show_progress=show_progress)
+        config = run_config_from_args(args)
+        if "," in config.camera:
+            from .multicamera import run_cameras
+
+            rig = run_cameras(config, show_progress=show_progress)
+            for camera, summary in zip(rig.cameras, rig.summaries):
+                print(f"--- {camera}\n{summary.table()}\n")
+            print(rig.table())
+            return rig.exit_code
+        summary = run(config, show_progress=show_progress)
     except LsqCalibError as exc:
         print(f"lsq-calib: error: {exc}", file=sys.stderr)
         return exc.exit_code

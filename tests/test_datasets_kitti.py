@@ -40,7 +40,7 @@ def test_sample_frames_camera_and_scan(kitti_sample: Path) -> None:
     assert (seq.camera.width, seq.camera.height) == (1242, 375)
     assert seq.camera.fx == pytest.approx(721.5377)
     assert seq.camera.cx == pytest.approx(609.5593)
-    assert not seq.camera.has_distortion
+    assert seq.lens is None  # rectified images: read as they are
     assert seq.image_paths[0].name == "000000.png" and seq.scan_paths[29].name == "000029.bin"
     img = seq.image(0)
     assert img.shape == (375, 1242, 3) and img.dtype == np.uint8

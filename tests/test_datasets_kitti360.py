@@ -34,7 +34,7 @@ def test_excerpt_frames_camera_and_ground_truth(kitti360_sample: Path) -> None:
     np.testing.assert_allclose(seq.timestamps, np.arange(25) * 0.1, atol=1e-12)
     assert not seq.has_poses and seq.pose_source == "none" and seq.T_cam_lidar_init is None
     cam = seq.camera
-    assert cam.shape == (376, 1408) and not cam.has_distortion
+    assert cam.shape == (376, 1408) and seq.lens is None
     np.testing.assert_allclose([cam.fx, cam.fy, cam.cx, cam.cy], [552.554261, 552.554261, 682.049453, 238.769549],
                                atol=1e-9)
     np.testing.assert_allclose(seq.T_cam_lidar_gt, README_GT, atol=1e-6, rtol=0)

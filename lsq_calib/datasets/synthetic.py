@@ -138,6 +138,8 @@ class SyntheticConfig:
         knots (times in s, strictly increasing) and held before the first and after the last; a
         factor of 0 between two knots is a stop (identical poses; the body sway follows the
         distance driven, so it pauses too). Empty (default): constant ``speed_mps``.
+    extra_cameras : KITTI camera numbers rendered besides camera 2 (``(3,)``: the right colour
+        camera, 0.54 m to its right, into ``image_3``), for multi-camera rigs.
     lens : ``"pinhole"`` (KITTI's camera 2) or ``"fisheye"``: an equidistant (Kannala-Brandt)
         lens with a 180 deg horizontal field of view over ``1242 * image_scale`` x half that
         pixels (:data:`FISHEYE_COEFFICIENTS`), centred, at camera 2's pose; the sequence then
@@ -175,6 +177,7 @@ class SyntheticConfig:
     speed_profile: tuple[tuple[float, float], ...] = ()
     traffic: str = "none"
     lens: str = "pinhole"
+    extra_cameras: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         def need(ok: bool, what: str) -> None:
@@ -210,6 +213,9 @@ class SyntheticConfig:
             object.__setattr__(self, "speed_profile", validate_speed_profile(self.speed_profile))
         except ValueError as exc:
             raise ConfigError(f"SyntheticConfig: speed_profile: {exc}") from None
+        object.__setattr__(self, "extra_cameras", tuple(int(c) for c in self.extra_cameras))
+        need(all(c in (0, 1, 3) for c in self.extra_cameras) and len(set(self.extra_cameras)) == len(self.extra_cameras),
+             f"extra_cameras must be distinct KITTI cameras 0, 1 or 3 (camera 2 is always rendered), got {self.extra_cameras}")
         need(self.lens in LENS_KINDS, f"lens must be one of {', '.join(LENS_KINDS)}, got '{self.lens}'")
         need(self.traffic in TRAFFIC_KINDS, f"traffic must be one of {', '.join(TRAFFIC_KINDS)}, got '{self.traffic}'")
 
@@ -253,7 +259,7 @@ FISHEYE_COEFFICIENTS = (0.02, -0.004, 0.0005, 0.0)
 
 #: Fields added while GENERATOR_VERSION stayed "2", with their defaults: left out of the hash and of
 #: ``ground_truth.json`` at these values, so that existing cache keys and files do not change.
-_LATE_FIELDS: dict[str, object] = {"speed_profile": (), "traffic": "none", "lens": "pinhole"}
+_LATE_FIELDS: dict[str, object] = {"speed_profile": (), "traffic": "none", "lens": "pinhole", "extra_cameras": ()}
 
 
 #: Ready-made hard and easy cases; ``replace(PRESETS[name], seed=...)`` for variations.
@@ -319,6 +325,14 @@ class Rig:
     Tr: np.ndarray
     projections: dict[int, np.ndarray]
     lens: Lens
+
+    def T_cam_lidar_of(self, camera: int) -> np.ndarray:
+        """(4, 4) ``T_cam_lidar`` of KITTI camera ``camera`` as a reader computes it from ``calib.txt``:
+        ``[I | inv(K_i) P_i[:, 3]] @ Tr``."""
+        P = self.projections[camera]
+        T = np.eye(4)
+        T[:3, 3] = np.linalg.solve(P[:, :3], P[:, 3])
+        return T @ self.Tr
 
 
 def make_rig(config: SyntheticConfig) -> Rig:
@@ -544,6 +558,10 @@ class SyntheticDrive:
         """(N, 4, 4) camera-2 poses ``T_world_lidar @ inv(T_cam_lidar)``."""
         return self.T_world_lidar @ se3_inverse(self.rig.T_cam_lidar)
 
+    def T_world_cam_of(self, camera: int) -> np.ndarray:
+        """(N, 4, 4) poses of KITTI camera ``camera`` (2: :attr:`T_world_cam`)."""
+        return self.T_world_cam if camera == 2 else self.T_world_lidar @ se3_inverse(self.rig.T_cam_lidar_of(camera))
+
     def render_scan(self, i: int, with_noise: bool = True) -> np.ndarray:
         """Scan of frame ``i``: (M, 4) float32 ``x, y, z`` (m, LiDAR frame) and intensity (albedo luma)."""
         return self.render_scan_with_labels(i, with_noise)[0]
@@ -570,29 +588,31 @@ class SyntheticDrive:
         p_lidar = d_lidar[keep] * r[keep, None]
         return np.column_stack([p_lidar, intensity[keep]]).astype(np.float32), hits.body[keep].astype(np.int16)
 
-    def camera_rays(self, i: int) -> tuple[np.ndarray, np.ndarray]:
-        """World origin (3,) and unit directions (H * W * k * k, 3) of frame ``i``'s camera rays."""
+    def camera_rays(self, i: int, camera: int = 2) -> tuple[np.ndarray, np.ndarray]:
+        """World origin (3,) and unit directions (H * W * k * k, 3) of frame ``i``'s camera rays
+        (KITTI camera ``camera``: all share the lens)."""
         if self._cam_dirs is None:
             self._cam_dirs = camera_directions(self.rig.lens, self.config.supersample)
-        T = self.T_world_cam[i]
+        T = self.T_world_cam_of(camera)[i]
         return T[:3, 3].copy(), rotate(T[:3, :3], self._cam_dirs)
 
-    def render_radiance(self, i: int) -> np.ndarray:
+    def render_radiance(self, i: int, camera: int = 2) -> np.ndarray:
         """Noise-free radiance image (H, W, 3) float32 in [0, 1] of frame ``i`` (box-filtered sub-pixels),
-        as the rig's lens records it."""
+        as the rig's lens records it from KITTI camera ``camera``."""
         cam = self.rig.lens
-        origin, d_world = self.camera_rays(i)
+        origin, d_world = self.camera_rays(i, camera)
         hits = self.world.cast(origin, d_world, self.timestamps[i])
         rad = self.world.radiance(hits, d_world)
         k2 = self.config.supersample**2
         return rad.reshape(cam.height, cam.width, k2, 3).mean(axis=2)
 
-    def render_image(self, i: int) -> np.ndarray:
-        """RGB uint8 image (H, W, 3) of frame ``i`` with its exposure and pixel noise."""
+    def render_image(self, i: int, camera: int = 2) -> np.ndarray:
+        """RGB uint8 image (H, W, 3) of frame ``i`` from KITTI camera ``camera``, with its exposure
+        (shared by the cameras) and pixel noise."""
         gain, bias = self.exposures[i]
-        img = gain * self.render_radiance(i) + bias
+        img = gain * self.render_radiance(i, camera) + bias
         if self.config.pixel_noise_sigma > 0:
-            rng = np.random.default_rng([self.noise_seed, 5, i])
+            rng = np.random.default_rng([self.noise_seed, 5, i] + ([] if camera == 2 else [camera]))
             img = img + rng.normal(0.0, self.config.pixel_noise_sigma / 255.0, size=img.shape)
         return np.clip(np.rint(img * 255.0), 0, 255).astype(np.uint8)
 
@@ -644,7 +664,8 @@ def generate_synthetic(config: SyntheticConfig, out_dir: str | Path) -> Path:
     t_start = time.perf_counter()
     drive = build_drive(config)
     seq = out_dir / "sequences" / SEQUENCE
-    (seq / "image_2").mkdir(parents=True, exist_ok=True)
+    for c in (2, *config.extra_cameras):
+        (seq / f"image_{c}").mkdir(parents=True, exist_ok=True)
     (seq / "velodyne").mkdir(parents=True, exist_ok=True)
     (out_dir / "poses").mkdir(parents=True, exist_ok=True)
     _write_calib(seq / "calib.txt", drive.rig)
@@ -658,7 +679,8 @@ def generate_synthetic(config: SyntheticConfig, out_dir: str | Path) -> Path:
         scan.tofile(seq / "velodyne" / f"{i:06d}.bin")
         if config.has_moving_objects:
             np.save(seq / DYNAMIC_DIR / f"{i:06d}.npy", body)
-        _write_png(seq / "image_2" / f"{i:06d}.png", drive.render_image(i))
+        for c in (2, *config.extra_cameras):
+            _write_png(seq / f"image_{c}" / f"{i:06d}.png", drive.render_image(i, c))
         n_points.append(len(scan))
     cam = drive.rig.lens
     truth = {
@@ -828,17 +850,24 @@ def load_synthetic(
     config: SyntheticConfig = SyntheticConfig(),
     cache_dir: Path | None = None,
     frames: slice | str | None = None,
+    camera: str = "cam2",
 ) -> Sequence:
     """The synthetic sequence of ``config`` as a :class:`Sequence` (built or reused from the cache).
+
+    ``camera``: KITTI's name of the camera whose images the sequence holds; a camera other than
+    ``cam2`` is added to ``config.extra_cameras`` (another dataset, rendered once and cached).
 
     Read back through the KITTI odometry reader, so ``T_cam_lidar_gt`` and the poses come from
     ``calib.txt`` and ``poses/00.txt`` like for real data. That reader re-anchors the poses (the
     first loaded frame is the world origin); :func:`read_ground_truth` gives them in the road frame.
     """
-    from .kitti import load_kitti_odometry
+    from .kitti import camera_index, load_kitti_odometry
 
+    index = camera_index(camera)
+    if index != 2 and index not in config.extra_cameras:
+        config = replace(config, extra_cameras=(*config.extra_cameras, index))
     root = default_synthetic_dataset(cache_dir, config)
-    seq = load_kitti_odometry(root, SEQUENCE, camera="cam2", frames=frames)
+    seq = load_kitti_odometry(root, SEQUENCE, camera=camera, frames=frames)
     rig = make_rig(config)
     lens = rig.lens if rig.lens.has_distortion else None  # KITTI's layout holds no distortion
     return replace(seq, name=f"synthetic/{config.hash()}",  # scans cast at one instant: no sweep
