@@ -199,3 +199,44 @@ def test_read_lens_refuses_a_K_that_is_not_a_plain_pinhole(tmp_path: Path, K, pr
     with pytest.raises(InputError, match="intr\\.yaml") as err:
         read_lens(path)
     assert problem in str(err.value)
+
+
+# ------------------------------------------------------------------------------ a folder dataset
+def _folder_with_lens(tmp_path: Path, lens: Lens, image_size: tuple[int, int]) -> Path:
+    import yaml
+
+    from lsq_calib.lens import lens_to_dict
+
+    folder = tmp_path / "rig"
+    (folder / "images").mkdir(parents=True)
+    (folder / "scans").mkdir()
+    (folder / "intrinsics.yaml").write_text(yaml.safe_dump(lens_to_dict(lens)))
+    rng = np.random.default_rng(0)
+    for i in range(2):
+        img = rng.integers(0, 255, (image_size[1], image_size[0], 3), dtype=np.uint8)
+        cv2.imwrite(str(folder / "images" / f"{i:06d}.png"), img)
+        (rng.normal(size=(50, 4)) + [10, 0, 0, 0]).astype(np.float32).tofile(folder / "scans" / f"{i:06d}.bin")
+    return folder
+
+
+def test_a_folder_dataset_with_a_lens_is_read_undistorted(tmp_path: Path) -> None:
+    from lsq_calib.app import check_input_files
+    from lsq_calib.datasets.folder import load_folder
+    from lsq_calib.datasets.io import read_image
+
+    lens = LENSES["equidistant"]
+    seq = load_folder(_folder_with_lens(tmp_path, lens, (lens.width, lens.height)))
+    assert seq.lens == lens and seq.camera == lens.undistorted_camera()
+    check_input_files(seq)  # the files have the lens's size
+    raw = read_image(seq.image_paths[0], lens.shape)
+    np.testing.assert_array_equal(seq.image(0), undistort_image(lens, raw))
+
+
+def test_a_folder_image_of_the_wrong_size_names_the_file(tmp_path: Path) -> None:
+    from lsq_calib.app import check_input_files
+    from lsq_calib.datasets.folder import load_folder
+
+    lens = LENSES["equidistant"]
+    seq = load_folder(_folder_with_lens(tmp_path, lens, (lens.width // 2, lens.height // 2)))
+    with pytest.raises(InputError, match=r"000000\.png: image is 320x160 but the camera expects 640x320"):
+        check_input_files(seq)
