@@ -14,6 +14,12 @@ returning a silently wrong pose.
 
 Conventions follow :mod:`lsq_calib.geometry`: ``T_world_lidar[t]`` maps LiDAR points of frame
 ``t`` into the world frame, which is the LiDAR frame of the first scan.
+
+KISS-ICP 1.3 (the field's reference pipeline) was compared with this on the shared KITTI and
+KITTI-360 samples and on synthetic sequences with true poses (``benchmarks/odometry_compare.py``,
+``docs/results.md``): it is about ten times faster, but on these 20-30 frame sequences its poses
+are less accurate (tens of mm per frame against about 1 mm here on the synthetic ones; a less
+crisp accumulated map on both real samples), so this stays the only backend.
 """
 from __future__ import annotations
 
