@@ -219,9 +219,9 @@ def _main(args: argparse.Namespace, show_progress: bool) -> int:
         )
     try:
         config = run_config_from_args(args)
-        if "," in config.camera:
-            from .multicamera import run_cameras
+        from .multicamera import is_rig, run_cameras
 
+        if is_rig(config):
             rig = run_cameras(config, show_progress=show_progress)
             for camera, summary in zip(rig.cameras, rig.summaries):
                 print(f"--- {camera}\n{summary.table()}\n")

@@ -27,10 +27,12 @@ def add_bag_options(parser: argparse.ArgumentParser) -> None:
     """The options of ``--dataset rosbag`` (``lsq-calib`` and ``lsq-calib convert``)."""
     group = parser.add_argument_group("ROS bags (--dataset rosbag --path BAG: a ROS 1 .bag or a ROS 2 bag folder)")
     group.add_argument("--image-topic", default=None, metavar="TOPIC",
-                       help="sensor_msgs/Image or CompressedImage topic (default: the bag's only one)")
+                       help="sensor_msgs/Image or CompressedImage topic (default: the bag's only one); to calibrate "
+                       "several cameras, comma-separated (each into OUT/<topic>/, compared in OUT/rig.json)")
     group.add_argument("--points-topic", default=None, metavar="TOPIC", help="sensor_msgs/PointCloud2 topic (default: the bag's only one)")
     group.add_argument("--info-topic", default=None, metavar="TOPIC",
-                       help="sensor_msgs/CameraInfo topic (default: the bag's only one, or the one beside the image topic)")
+                       help="sensor_msgs/CameraInfo topic (default: the bag's only one, or the one beside the image topic); "
+                       "with several image topics, one per topic, comma-separated")
     group.add_argument("--intrinsics", type=Path, default=None, metavar="FILE",
                        help="intrinsics file (as the folder format's intrinsics.yaml) instead of CameraInfo")
     group.add_argument("--poses-topic", default=None, metavar="TOPIC",

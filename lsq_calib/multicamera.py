@@ -1,8 +1,9 @@
 """Several cameras around one LiDAR: each camera's ``T_cam_lidar``, and how well they agree.
 
-``--camera cam2,cam3`` runs :func:`lsq_calib.pipeline.run` once per camera on the same scans and
-the same LiDAR poses (the odometry runs once; its cache is shared), each into its own folder
-``OUT/<camera>/``. The cameras are then compared pair by pair with the first: the estimated
+``--camera cam2,cam3`` (or, for a bag, ``--image-topic /front/image_raw,/left/image_raw``) runs
+:func:`lsq_calib.pipeline.run` once per camera on the same scans and the same LiDAR poses (the
+odometry runs once; its cache is shared), each into its own folder ``OUT/<camera>/`` (a topic's
+folder is its name with ``/`` as ``_``). The cameras are then compared pair by pair with the first: the estimated
 camera-to-camera transform ``T_b_a = T_b_lidar @ inv(T_a_lidar)``, its covariance, and, where
 the dataset knows both extrinsics (KITTI's ``P2``, ``P3``), the known transform and the
 difference. ``OUT/rig.json`` holds the comparison.
@@ -40,6 +41,31 @@ def camera_names(text: str) -> list[str]:
     if len(set(names)) != len(names):
         raise ConfigError(f"--camera '{text}' names a camera twice")
     return names
+
+
+def is_rig(config: RunConfig) -> bool:
+    """``config`` names several cameras: ``camera`` or, for a bag, ``image_topic`` comma-separated."""
+    topic = config.dataset_options.get("image_topic") if config.dataset == "rosbag" else None
+    return "," in config.camera or (topic is not None and "," in str(topic))
+
+
+def rig_members(config: RunConfig) -> list[tuple[str, RunConfig]]:
+    """``(name, one-camera config)`` per camera of a rig config (:func:`is_rig`), in the order given.
+
+    A bag's image topics may come with as many ``info_topic`` entries (comma-separated, in the
+    same order); else each topic's ``CameraInfo`` is found beside it."""
+    if "," in config.camera:
+        return [(name, replace(config, camera=name)) for name in camera_names(config.camera)]
+    options = config.dataset_options
+    topics = camera_names(str(options["image_topic"]))
+    infos: list[str | None] = [None] * len(topics)
+    if options.get("info_topic"):
+        infos = list(camera_names(str(options["info_topic"])))
+        if len(infos) != len(topics):
+            raise ConfigError(f"--info-topic names {len(infos)} topics for {len(topics)} image topics")
+    return [(topic.strip("/").replace("/", "_") or "camera",
+             replace(config, dataset_options={**options, "image_topic": topic, "info_topic": info}))
+            for topic, info in zip(topics, infos)]
 
 
 def relative_pose(ra: CalibrationResult, rb: CalibrationResult, gt_a: np.ndarray | None = None,
@@ -114,7 +140,7 @@ class RigSummary:
 
 
 def run_cameras(config: RunConfig, show_progress: bool = False) -> RigSummary:
-    """Calibrate each camera of ``config.camera`` (comma-separated) and compare them (module doc).
+    """Calibrate each camera of a rig config (:func:`rig_members`) and compare them (module doc).
 
     Every camera's data is opened and checked before anything is written; the LiDAR odometry
     (when the data has no poses) runs for the first camera and is reused by the others.
@@ -123,24 +149,25 @@ def run_cameras(config: RunConfig, show_progress: bool = False) -> RigSummary:
     ------
     ConfigError : fewer than two cameras, or a bad name; as :func:`lsq_calib.pipeline.run` raises.
     """
-    names = camera_names(config.camera)
-    if len(names) < 2:
+    members = rig_members(config)
+    names = [name for name, _ in members]
+    if len(members) < 2:
         raise ConfigError(f"--camera '{config.camera}': a rig run needs two or more cameras")
     truths = []
-    for name in names:  # bad data of any camera stops the run before a folder is made
-        sequence = open_sequence(config.dataset, synthetic=config.synthetic, root=config.root, seq=config.seq,
-                                 path=config.path, camera=name, frames=config.frames, drive=config.drive,
-                                 options=config.dataset_options)
+    for _, member in members:  # bad data of any camera stops the run before a folder is made
+        sequence = open_sequence(member.dataset, synthetic=member.synthetic, root=member.root, seq=member.seq,
+                                 path=member.path, camera=member.camera, frames=member.frames, drive=member.drive,
+                                 options=member.dataset_options)
         truths.append(sequence.T_cam_lidar_gt)
     out_dir = prepare_out_dir(config.out, config.dataset, config.force)
     summaries: list[RunSummary] = []
     odometry_cache: Path | None = None
-    for name in names:
+    for name, member in members:
         camera_dir = out_dir / name
         if odometry_cache is not None:
             camera_dir.mkdir(parents=True, exist_ok=True)
             shutil.copy2(odometry_cache, camera_dir / odometry_cache.name)
-        summary = run(replace(config, camera=name, out=camera_dir, force=True), show_progress)
+        summary = run(replace(member, out=camera_dir, force=True), show_progress)
         cache = camera_dir / "lidar_odometry.npz"
         odometry_cache = cache if cache.is_file() else odometry_cache
         summaries.append(summary)

@@ -547,3 +547,32 @@ def test_a_fisheye_jpeg_bag_calibrates(tmp_path: Path) -> None:
     print(f"fisheye bag: {res.status}, E_r {err.rotation_deg:.3f} deg, E_t {err.translation_m:.4f} m, "
           f"{res.timings_s['total']:.0f} s")
     assert res.status == "calibrated" and err.rotation_deg <= 0.15 and err.translation_m <= 0.03
+
+
+def test_two_image_topics_calibrate_as_a_rig(scene, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A bag with two image topics (the same camera recorded twice, each with its CameraInfo) and
+    ``--image-topic A,B``: one result folder per topic, and rig.json relating them (the same
+    data twice: the identity)."""
+    monkeypatch.setenv("LSQ_CALIB_CACHE", str(tmp_path / "cache"))
+    ts = _typestore("mcap")
+    msgs = []
+    for i in range(len(scene)):
+        t = T0 + float(scene.timestamps[i])
+        msgs.append(("/lidar/points", "sensor_msgs/msg/PointCloud2", t, _cloud(ts, t, scene.scan(i))))
+        for cam in ("front", "left"):
+            msgs.append((f"/{cam}/image_raw", "sensor_msgs/msg/Image", t + 0.003, _image(ts, t + 0.003, scene.image(i))))
+    for cam in ("front", "left"):
+        msgs.append((f"/{cam}/camera_info", "sensor_msgs/msg/CameraInfo", T0, _info(ts, T0, scene.camera)))
+    msgs.append(("/tf_static", "tf2_msgs/msg/TFMessage", T0, _tf_static(ts, "camera", "lidar", scene.T_cam_lidar_gt)))
+    bag = write_bag(tmp_path / "two_cameras", "mcap", msgs)
+    out = tmp_path / "rig"
+    code = cli_main(["--dataset", "rosbag", "--path", str(bag), "--image-topic", "/front/image_raw,/left/image_raw",
+                     "--config", "data/tiny_synthetic.yaml", "--out", str(out)])
+    rig = json.loads((out / "rig.json").read_text())
+    assert list(rig["cameras"]) == ["front_image_raw", "left_image_raw"]
+    assert all((out / name / "result.json").is_file() for name in rig["cameras"])
+    (pair,) = rig["pairs"]
+    np.testing.assert_allclose(pair["T_b_a"]["matrix"], np.eye(4), atol=1e-9)
+    assert pair["known"] is None  # a bag has no ground truth
+    status = json.loads((out / "front_image_raw" / "result.json").read_text())["status"]
+    assert code == {"calibrated": 0, "poorly_constrained": 4, "failed": 6}[status]
