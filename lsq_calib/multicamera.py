@@ -2,8 +2,9 @@
 
 ``--camera cam2,cam3`` (or, for a bag, ``--image-topic /front/image_raw,/left/image_raw``) runs
 :func:`lsq_calib.pipeline.run` once per camera on the same scans and the same LiDAR poses (the
-odometry runs once; its cache is shared), each into its own folder ``OUT/<camera>/`` (a topic's
-folder is its name with ``/`` as ``_``). The cameras are then compared pair by pair with the first: the estimated
+odometry runs for the first camera; the others take its poses when their scans have the same
+content), each into its own folder ``OUT/<camera>/`` (a topic's folder is its name with ``/`` as
+``_``). The cameras are then compared pair by pair with the first: the estimated
 camera-to-camera transform ``T_b_a = T_b_lidar @ inv(T_a_lidar)``, its covariance, and, where
 the dataset knows both extrinsics (KITTI's ``P2``, ``P3``), the known transform and the
 difference. ``OUT/rig.json`` holds the comparison.
@@ -14,7 +15,6 @@ the cameras share (the LiDAR map and poses), so it is a lower bound when the map
 """
 from __future__ import annotations
 
-import shutil
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -26,6 +26,7 @@ from .calibrate import CalibrationResult
 from .errors import ConfigError
 from .geometry import se3_adjoint, se3_inverse
 from .metrics import calibration_error
+from .odometry import OdometryResult, scan_fingerprint
 from .pipeline import RunConfig, RunSummary, run
 from .report import transform_dict
 
@@ -143,7 +144,8 @@ def run_cameras(config: RunConfig, show_progress: bool = False) -> RigSummary:
     """Calibrate each camera of a rig config (:func:`rig_members`) and compare them (module doc).
 
     Every camera's data is opened and checked before anything is written; the LiDAR odometry
-    (when the data has no poses) runs for the first camera and is reused by the others.
+    (when the data has no poses) runs for the first camera, and a camera whose scans have the
+    same content (size and sampled hash, whatever their path) takes its poses.
 
     Raises
     ------
@@ -153,23 +155,24 @@ def run_cameras(config: RunConfig, show_progress: bool = False) -> RigSummary:
     names = [name for name, _ in members]
     if len(members) < 2:
         raise ConfigError(f"--camera '{config.camera}': a rig run needs two or more cameras")
-    truths = []
+    truths, scan_contents = [], []
     for _, member in members:  # bad data of any camera stops the run before a folder is made
         sequence = open_sequence(member.dataset, synthetic=member.synthetic, root=member.root, seq=member.seq,
                                  path=member.path, camera=member.camera, frames=member.frames, drive=member.drive,
                                  options=member.dataset_options)
         truths.append(sequence.T_cam_lidar_gt)
+        scan_contents.append(None if sequence.has_poses else [scan_fingerprint(p)[1::2] for p in sequence.scan_paths])
     out_dir = prepare_out_dir(config.out, config.dataset, config.force)
     summaries: list[RunSummary] = []
-    odometry_cache: Path | None = None
-    for name, member in members:
+    first_poses: tuple[np.ndarray, str] | None = None
+    for k, (name, member) in enumerate(members):
         camera_dir = out_dir / name
-        if odometry_cache is not None:
-            camera_dir.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(odometry_cache, camera_dir / odometry_cache.name)
-        summary = run(replace(member, out=camera_dir, force=True), show_progress)
+        # the same scans (by content: a bag's topics are extracted apart) take the first camera's poses
+        shared = first_poses if scan_contents[k] is not None and scan_contents[k] == scan_contents[0] else None
+        summary = run(replace(member, out=camera_dir, force=True), show_progress, poses=shared)
         cache = camera_dir / "lidar_odometry.npz"
-        odometry_cache = cache if cache.is_file() else odometry_cache
+        if k == 0 and cache.is_file():
+            first_poses = (OdometryResult.load(cache).T_world_lidar, f"LiDAR odometry of {name} ({cache})")
         summaries.append(summary)
     pairs = tuple({"a": names[0], "b": b, **relative_pose(summaries[0].result, s.result, truths[0], gt)}
                   for b, s, gt in zip(names[1:], summaries[1:], truths[1:]))

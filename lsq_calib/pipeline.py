@@ -305,8 +305,12 @@ def write_coloured_cloud(sequence: Sequence, T_cam_lidar: np.ndarray, out_dir: P
     return path, {"n_map_points": int(len(map_world)), "n_coloured": int(seen.sum()), "n_views": len(views)}
 
 
-def run(config: RunConfig, show_progress: bool = False) -> RunSummary:
+def run(config: RunConfig, show_progress: bool = False,
+        poses: tuple[np.ndarray, str] | None = None) -> RunSummary:
     """Calibrate the dataset of ``config`` and write its result folder.
+
+    ``poses``: ``(T_world_lidar (N, 4, 4), source)`` for a dataset without poses of its own,
+    instead of running the LiDAR odometry (the other cameras of a rig reuse the first's).
 
     Raises
     ------
@@ -330,6 +334,8 @@ def run(config: RunConfig, show_progress: bool = False) -> RunSummary:
 
     t = time.perf_counter()
     odometry_diag = None
+    if poses is not None and not sequence.has_poses:
+        sequence = sequence.with_poses(*poses)
     if not sequence.has_poses:
         sequence, odometry_diag = _odometry_poses(sequence, out_dir, config, show_progress)
         timings["odometry"] = time.perf_counter() - t

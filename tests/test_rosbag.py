@@ -574,5 +574,8 @@ def test_two_image_topics_calibrate_as_a_rig(scene, tmp_path: Path, monkeypatch:
     (pair,) = rig["pairs"]
     np.testing.assert_allclose(pair["T_b_a"]["matrix"], np.eye(4), atol=1e-9)
     assert pair["known"] is None  # a bag has no ground truth
+    # the odometry ran once: the second topic's scans (extracted apart, same content) took its poses
+    assert json.loads((out / "left_image_raw" / "run.json").read_text())["pose_source"].startswith(
+        "LiDAR odometry of front_image_raw")
     status = json.loads((out / "front_image_raw" / "result.json").read_text())["status"]
     assert code == {"calibrated": 0, "poorly_constrained": 4, "failed": 6}[status]
