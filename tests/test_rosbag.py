@@ -442,13 +442,15 @@ def test_cli_errors_are_one_line(scene, tmp_path: Path, capsys: pytest.CaptureFi
 
 
 # ------------------------------------------------------------------------------ calibration smoke
-def test_bag_calibrates_as_the_kitti_layout_copy(scene, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """The tiny scene from a ROS 1 bag (poses from Odometry via /tf_static) and from its KITTI
-    layout give the same extrinsic (two tiny runs: about 15 s)."""
+@pytest.mark.parametrize("storage", ["ros1", "sqlite3"])
+def test_bag_calibrates_as_the_kitti_layout_copy(scene, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                 storage: str) -> None:
+    """The tiny scene from a ROS 1 or ROS 2 bag (poses from Odometry via /tf_static) and from its
+    KITTI layout give the same extrinsic (two tiny runs: about 15 s)."""
     from lsq_calib.geometry import se3_exp
 
     monkeypatch.setenv("LSQ_CALIB_CACHE", str(tmp_path / "cache"))
-    bag = scene_bag(tmp_path, scene, "ros1", odometry=True)
+    bag = scene_bag(tmp_path, scene, storage, odometry=True)
     init = tmp_path / "init.txt"
     np.savetxt(init, se3_exp(np.array([0.05, -0.03, 0.04, 0.01, -0.015, 0.02])) @ scene.T_cam_lidar_gt)
     kitti_root = Path(scene.image_paths[0]).parents[3]  # <cache>/<key>/sequences/00/image_2/000000.png
