@@ -120,6 +120,17 @@ def command_logging(verbose: int, progress_bars: bool = False, progress_lines: b
 
 
 # ------------------------------------------------------------------------------ data and folders
+def camera_names(text: str) -> list[str]:
+    """``"cam2,cam3"`` -> ``["cam2", "cam3"]`` (cameras, or a bag's topics, of a rig run);
+    :class:`ConfigError` for an empty name or a repeat."""
+    names = [part.strip() for part in str(text).split(",")]
+    if any(not n for n in names):
+        raise ConfigError(f"'{text}': an empty name (write e.g. cam2,cam3)")
+    if len(set(names)) != len(names):
+        raise ConfigError(f"'{text}' names a camera twice")
+    return names
+
+
 def open_sequence(kind: str, *, synthetic: SyntheticConfig | None = None, root: Path | None = None,
                   seq: str | int | None = None, path: Path | None = None, camera: str = "cam2",
                   frames: str | None = None, name: str | None = None, drive: str | int | None = None,

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from . import __version__
-from .app import DATASET_KINDS, ArgumentParser, command_logging, default_camera
+from .app import DATASET_KINDS, ArgumentParser, camera_names, command_logging, default_camera
 from .errors import LsqCalibError
 from .initial import INIT_HELP
 
@@ -117,13 +117,16 @@ CAMERA_NAMES = ("cam0", "cam1", "cam2", "cam3")
 
 def _camera_list(text: str) -> str:
     """``--camera`` value: one name of :data:`CAMERA_NAMES` or several, comma-separated, none twice."""
-    names = [part.strip() for part in text.split(",")]
+    from .errors import ConfigError
+
+    try:
+        names = camera_names(text)
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
     bad = [n for n in names if n not in CAMERA_NAMES]
     if bad:
         raise argparse.ArgumentTypeError(f"unknown camera '{bad[0]}' (choose from {', '.join(CAMERA_NAMES)}, "
                                          "or several comma-separated)")
-    if len(set(names)) != len(names):
-        raise argparse.ArgumentTypeError(f"'{text}' names a camera twice")
     return ",".join(names)
 
 

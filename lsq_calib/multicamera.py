@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from .app import open_sequence, prepare_out_dir, write_json
+from .app import camera_names, open_sequence, prepare_out_dir, write_json
 from .calibrate import CalibrationResult
 from .errors import ConfigError
 from .geometry import se3_adjoint, se3_inverse
@@ -32,16 +32,6 @@ from .report import transform_dict
 
 #: the exit code of a rig is its worst camera's: a failed camera fails the rig
 _SEVERITY = {"calibrated": 0, "poorly_constrained": 1, "failed": 2}
-
-
-def camera_names(text: str) -> list[str]:
-    """``"cam2,cam3"`` -> ``["cam2", "cam3"]``; :class:`ConfigError` for an empty name or a repeat."""
-    names = [part.strip() for part in str(text).split(",")]
-    if any(not n for n in names):
-        raise ConfigError(f"--camera '{text}': an empty camera name (write e.g. cam2,cam3)")
-    if len(set(names)) != len(names):
-        raise ConfigError(f"--camera '{text}' names a camera twice")
-    return names
 
 
 def is_rig(config: RunConfig) -> bool:

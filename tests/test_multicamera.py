@@ -9,10 +9,11 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from lsq_calib.app import camera_names
 from lsq_calib.cli import main as cli_main
 from lsq_calib.errors import ConfigError
 from lsq_calib.geometry import se3_exp, se3_inverse, se3_log
-from lsq_calib.multicamera import camera_names, relative_pose
+from lsq_calib.multicamera import relative_pose
 
 
 def test_camera_names() -> None:
