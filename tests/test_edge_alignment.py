@@ -284,3 +284,37 @@ def test_a_point_on_its_edge_is_an_inlier_of_the_default_edge_loss(widen):
     f_scale = np.sqrt(img.weight_edge) * img.edge_loss_px / SIGMA_EDGE_PX
     assert curvature_weights(np.array([weight * floor]), "huber", f_scale)[0] > 0
     assert curvature_weights(np.array([weight * floor]), "huber", np.sqrt(img.weight_edge) * 0.4 / SIGMA_EDGE_PX)[0] == 0
+
+
+def test_on_surface_puts_a_grazed_top_face_edge_on_the_face_and_leaves_a_facing_one():
+    """A 4 m deep slab whose top face lies 0.3 m below a 64-ring sensor (a car cab's roof): the
+    last return on the top face is nearer than its far edge, so at the near range the point sits
+    above the face; ``on_surface`` moves it along its ray onto the face. Where the last return is
+    on the front face (the top face unsampled in that column) nothing tells where the far edge is
+    and the point stays; the slab's sides (facing the sensor) keep their points too."""
+    elevations = np.linspace(2.0, -8.33, 32)
+    d = _ring_directions(elevations, 0.2).reshape(-1, 3)
+    d = d[(d[:, 0] > 0.9) & (np.abs(d[:, 1]) < 0.1)]
+    top, x0, x1 = -0.3, 8.0, 12.0
+    t = np.full(len(d), 40.0 / d[:, 0])  # a far wall
+    t_top = np.where(d[:, 2] < 0, top / np.minimum(d[:, 2], -1e-9), np.inf)
+    on_top = (t_top * d[:, 0] >= x0) & (t_top * d[:, 0] <= x1)
+    t_front = x0 / d[:, 0]
+    on_front = (t_front * d[:, 2] <= top) & (t_front * d[:, 2] >= top - 1.0)
+    t = np.where(on_top, np.minimum(t, t_top), t)
+    t = np.where(on_front, np.minimum(t, t_front), t)
+    scan = t[:, None] * d
+    plain, moved = lidar_edge_points(scan), lidar_edge_points(scan, on_surface=True)
+    assert len(plain) == len(moved) > 5
+    upper = plain[:, 2] > top - 0.1  # the slab's top edge (its sides give the rest)
+    grazed = upper & (plain[:, 0] > x0 + 0.05)  # the last return on the top face
+    assert grazed.sum() > 5
+    assert np.all(plain[grazed, 2] > top + 0.005), "at the near range the points float above the top face"
+    # on the face where the return before the last one was on it too (with it on the front face
+    # the extended line is a crease's, and the point moves only part of the way)
+    assert np.mean(np.abs(moved[grazed, 2] - top) < 0.005) > 0.25, "on the surface they lie on the top face"
+    assert np.all(np.abs(moved[grazed, 2] - top) <= np.abs(plain[grazed, 2] - top) + 1e-9)
+    assert np.all(np.linalg.norm(moved, axis=1) >= np.linalg.norm(plain, axis=1) - 1e-9)
+    side = ~upper
+    assert side.any()
+    np.testing.assert_allclose(moved[side], plain[side], atol=1e-6)

@@ -75,6 +75,7 @@ def lidar_edge_points(
     vertical: bool = True,
     max_azimuth_gap_deg: float = 0.3,
     grazing_ratio: float = 3.0,
+    on_surface: bool = False,
 ) -> np.ndarray:
     """Foreground points of the depth discontinuities of one scan, in its own frame.
 
@@ -106,6 +107,18 @@ def lidar_edge_points(
         by 10-20 % per ring with no contour: on the synthetic default they were a sixth of the
         edge points, and the edge term alone fitted from the truth ended 0.075 deg / 2.4 cm off
         with them and 0.051 deg / 1.7 cm without (ratio 3; 2: 0.038 deg, 5: 0.064 deg).
+    on_surface : put the point where the midway ray meets the foreground surface extended from
+        the near return's other neighbour through it (kept between the near range and half the
+        jump beyond it), instead of at the near range. On a surface facing the sensor this is the
+        near range; on one the beams graze (the top face of a car cab a few centimetres below the
+        sensor, a limb of a cylinder) the contour lies farther than the last return on it, and at
+        the near range the point sits above / outside the surface: seen from a camera 7 cm lower,
+        the cab roofs' top-edge points of the synthetic default lie 0.5 px outside their
+        silhouettes on average and cause about half the edge term's +1.9 cm along the optical
+        axis. Edge term alone from the truth, off -> on: synthetic default 0.060 deg / 1.92 cm
+        -> 0.060 deg / 1.58 cm (z +1.89 -> +1.51 cm), ``traffic`` 0.085 deg / 2.30 cm -> 0.072 deg
+        / 2.07 cm, KITTI sample 0.096 deg / 2.49 cm -> 0.093 deg / 2.49 cm, KITTI-360 excerpt
+        0.511 deg / 18.8 cm -> 0.526 deg / 18.9 cm. Off by default until full runs confirm it.
 
     Returns
     -------
@@ -146,7 +159,7 @@ def lidar_edge_points(
         both = (upper >= 0) & (lower >= 0)
         below[upper[both]], above[lower[both]] = lower[both], upper[both]
         directions += [(above, below), (below, above)]
-    fg_parts, bg_parts = [], []
+    fg_parts, bg_parts, prior_parts = [], [], []
     for ahead, behind in directions:
         near = np.flatnonzero(ahead >= 0)
         far = ahead[near]
@@ -159,12 +172,33 @@ def lidar_edge_points(
         hit &= jump > grazing_ratio * lead
         fg_parts.append(near[hit])
         bg_parts.append(far[hit])
-    fg, bg = np.concatenate(fg_parts), np.concatenate(bg_parts)
+        prior_parts.append(prior[hit])
+    fg, bg, prior = np.concatenate(fg_parts), np.concatenate(bg_parts), np.concatenate(prior_parts)
     # the contour lies between the last beam on the object and the first one past it: put the
     # point midway in direction (at the object's range), which removes the half-step bias of
     # the beam on the object (always inside the silhouette)
     mid = unit[fg] + unit[bg]
-    return r[fg, None] * mid / np.linalg.norm(mid, axis=1, keepdims=True)
+    mid /= np.linalg.norm(mid, axis=1, keepdims=True)
+    rng = r[fg]
+    if on_surface:
+        rng = _range_on_surface(mid, p[fg], np.where(prior[:, None] >= 0, p[np.maximum(prior, 0)], p[fg]),
+                                r[fg], r[fg] + 0.5 * (r[bg] - r[fg]))
+    return rng[:, None] * mid
+
+
+def _range_on_surface(ray: np.ndarray, p1: np.ndarray, p0: np.ndarray, lo: np.ndarray, hi: np.ndarray
+                      ) -> np.ndarray:
+    """Range (E,) along unit ``ray`` (E, 3) of its closest approach to the line from ``p0`` through
+    ``p1`` (E, 3), clipped to [lo, hi]; ``lo`` where the line is degenerate (p0 == p1) or parallel."""
+    d = p1 - p0
+    a12 = -np.einsum("ij,ij->i", ray, d)
+    a22 = np.einsum("ij,ij->i", d, d)
+    b1 = np.einsum("ij,ij->i", ray, p1)
+    b2 = -np.einsum("ij,ij->i", d, p1)
+    det = a22 - a12 * a12  # |ray| = 1
+    ok = det > 1e-9 * np.maximum(a22, 1e-12)
+    lam = np.where(ok, (a22 * b1 - a12 * b2) / np.where(ok, det, 1.0), lo)
+    return np.clip(lam, lo, hi)
 
 
 def canny_edges(gray: np.ndarray, canny_low: float = 40.0, canny_high: float = 120.0,
