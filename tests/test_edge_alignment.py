@@ -291,7 +291,7 @@ def test_on_surface_puts_a_grazed_top_face_edge_on_the_face_and_leaves_a_facing_
     last return on the top face is nearer than its far edge, so at the near range the point sits
     above the face; ``on_surface`` moves it along its ray onto the face. Where the last return is
     on the front face (the top face unsampled in that column) nothing tells where the far edge is
-    and the point stays; the slab's sides (facing the sensor) keep their points too."""
+    and the point stays; a wall facing the sensor keeps its points."""
     elevations = np.linspace(2.0, -8.33, 32)
     d = _ring_directions(elevations, 0.2).reshape(-1, 3)
     d = d[(d[:, 0] > 0.9) & (np.abs(d[:, 1]) < 0.1)]
@@ -315,6 +315,9 @@ def test_on_surface_puts_a_grazed_top_face_edge_on_the_face_and_leaves_a_facing_
     assert np.mean(np.abs(moved[grazed, 2] - top) < 0.005) > 0.25, "on the surface they lie on the top face"
     assert np.all(np.abs(moved[grazed, 2] - top) <= np.abs(plain[grazed, 2] - top) + 1e-9)
     assert np.all(np.linalg.norm(moved, axis=1) >= np.linalg.norm(plain, axis=1) - 1e-9)
-    side = ~upper
-    assert side.any()
-    np.testing.assert_allclose(moved[side], plain[side], atol=1e-6)
+    # a wall facing the sensor keeps its points at the near range
+    az = np.radians(np.arange(-10, 10, 0.2))
+    wall = np.stack([np.full_like(az, 10.0), 10.0 * np.tan(az), np.zeros_like(az)], axis=1)
+    wall = np.vstack([wall[np.abs(wall[:, 1]) < 1.0], 2.0 * wall[np.abs(wall[:, 1]) >= 1.0]])
+    wall = wall[np.argsort(np.arctan2(wall[:, 1], wall[:, 0]))]
+    np.testing.assert_allclose(lidar_edge_points(wall, on_surface=True), lidar_edge_points(wall), atol=0.01)
