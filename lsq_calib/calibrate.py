@@ -340,7 +340,7 @@ def level_terms(level: LevelData, proxy: GaussianProxy, config: CalibrationConfi
         # the loss threshold in units of the whitened residual, from the one in pixels of the level
         f_scale = np.sqrt(img.weight_edge) * img.edge_loss_px / SIGMA_EDGE_PX
         terms[EDGE_ALIGNMENT] = Term(edge_block, weight=np.sqrt(img.weight_edge) / (SIGMA_EDGE_PX * widen),
-                                     loss=robust.loss, f_scale=f_scale, name=EDGE_ALIGNMENT)
+                                     loss=img.edge_loss, f_scale=f_scale, name=EDGE_ALIGNMENT)
     if config.experimental.rendered_photometric:
         photo_block = PhotometricResidual(proxy, level.camera, level.T_world_lidar, level.photometric_samples(rng),
                                           RenderConfig())

@@ -131,6 +131,10 @@ class ImageConfig:
         floor: smoothed, the field reads 0.73 px on a straight edge, so a threshold below that
         (0.4 px, what ``robust.f_scale`` gave at weight 100) puts every point in the Huber loss's
         linear part, where its curvature is 0 and the covariance gets no information from edges.
+    edge_loss : the robust loss of the edge term alone (a name of :mod:`lsq_calib.robust`:
+        ``"huber"``, ``"cauchy"``, ...), at the threshold ``edge_loss_px``; every other term
+        keeps ``robust.loss``. A redescending loss (``"cauchy"``) lets go of the LiDAR edge
+        points whose image edge Canny missed, which a Huber loss drags to whatever edge is near.
     edge_min_cells : the edge term is used only when the LiDAR depth edges in view lie in at
         least this many world cells (of ``covariance.cell_m``); otherwise it is switched off and
         the result records that decision.
@@ -147,6 +151,7 @@ class ImageConfig:
     edges: bool = True
     weight_edge: float = 100.0
     edge_loss_px: float = 1.5
+    edge_loss: str = "huber"
     edge_min_cells: int = 10
     texture_max_density: float = 0.0
 
@@ -158,6 +163,9 @@ class ImageConfig:
         _check("image", "weight_edge", _finite(self.weight_edge) and self.weight_edge >= 0, "a number >= 0",
                self.weight_edge)
         _check("image", "edge_loss_px", _positive(self.edge_loss_px), "a number > 0 (px)", self.edge_loss_px)
+        from .robust import LOSSES
+
+        _check("image", "edge_loss", self.edge_loss in LOSSES, f"one of {', '.join(LOSSES)}", self.edge_loss)
         _check("image", "edge_min_cells", _count(self.edge_min_cells, 0), "an integer >= 0", self.edge_min_cells)
         _check("image", "texture_max_density", _finite(self.texture_max_density) and 0 <= self.texture_max_density <= 1,
                "a number in [0, 1]", self.texture_max_density)

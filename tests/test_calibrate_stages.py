@@ -103,7 +103,7 @@ def test_configuration_is_small_and_documented() -> None:
     from lsq_calib import config as cfg
 
     names = cfg.user_fields()
-    assert len(names) <= 35, names
+    assert len(names) <= 36, names  # 36: image.edge_loss (the edge term's own robust loss, 2026-12-17)
     for dotted in names:
         group, _, name = dotted.rpartition(".")
         owner = getattr(CalibrationConfig(), group) if group else CalibrationConfig()

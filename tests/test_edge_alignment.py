@@ -321,3 +321,29 @@ def test_on_surface_puts_a_grazed_top_face_edge_on_the_face_and_leaves_a_facing_
     wall = np.vstack([wall[np.abs(wall[:, 1]) < 1.0], 2.0 * wall[np.abs(wall[:, 1]) >= 1.0]])
     wall = wall[np.argsort(np.arctan2(wall[:, 1], wall[:, 0]))]
     np.testing.assert_allclose(lidar_edge_points(wall, on_surface=True), lidar_edge_points(wall), atol=0.01)
+
+
+@pytest.mark.parametrize("loss", ["huber", "cauchy"])
+def test_image_edge_loss_is_the_edge_terms_loss_and_no_other(loss):
+    """``image.edge_loss`` sets the robust loss of the edge term (at the ``edge_loss_px``
+    threshold); ``robust.loss`` stays that of every other term."""
+    from dataclasses import replace
+    from types import SimpleNamespace
+
+    from lsq_calib.calibrate import EDGE_ALIGNMENT, SIGMA_EDGE_PX, LevelData, level_terms
+    from lsq_calib.config import CalibrationConfig, ImageConfig, RobustConfig
+
+    edges = np.zeros((CAMERA.height, CAMERA.width), dtype=bool)
+    edges[:, 200] = True
+    points = np.c_[np.zeros(20), np.linspace(-1.0, 1.0, 20), np.full(20, 10.0)]  # on the edge, 10 m ahead
+    data = SimpleNamespace(camera=CAMERA, T_world_lidar={0: np.eye(4)}, frames=np.array([0]), grays={},
+                           edges={0: (points, edges)}, edge_term=True)
+    config = replace(CalibrationConfig(), image=ImageConfig(edge_loss=loss), robust=RobustConfig(loss="soft_l1"))
+    terms = level_terms(LevelData(data, SimpleNamespace(scale=1.0)), None, config, np.eye(4),  # type: ignore[arg-type]
+                        np.random.default_rng(0))
+    term = terms[EDGE_ALIGNMENT]
+    assert term.loss == loss
+    assert np.isclose(term.f_scale, np.sqrt(config.image.weight_edge) * config.image.edge_loss_px / SIGMA_EDGE_PX)
+    assert CalibrationConfig().image.edge_loss == "huber"
+    with pytest.raises(ConfigError, match="image.edge_loss"):
+        ImageConfig(edge_loss="tukey")
