@@ -339,8 +339,12 @@ def level_terms(level: LevelData, proxy: GaussianProxy, config: CalibrationConfi
         edge_block = EdgeAlignmentResidual(level.data.camera, frames, max_px, group_cell_m=config.covariance.cell_m)
         # the loss threshold in units of the whitened residual, from the one in pixels of the level
         f_scale = np.sqrt(img.weight_edge) * img.edge_loss_px / SIGMA_EDGE_PX
+        # image.edge_loss at the finest level; the coarser ones find the basin with robust.loss
+        # (a redescending loss there lets go of the far points: the traffic scene's start lost it)
+        finest = level.scale >= max(config.schedule.pyramid_scales)
         terms[EDGE_ALIGNMENT] = Term(edge_block, weight=np.sqrt(img.weight_edge) / (SIGMA_EDGE_PX * widen),
-                                     loss=img.edge_loss, f_scale=f_scale, name=EDGE_ALIGNMENT)
+                                     loss=img.edge_loss if finest else robust.loss, f_scale=f_scale,
+                                     name=EDGE_ALIGNMENT)
     if config.experimental.rendered_photometric:
         photo_block = PhotometricResidual(proxy, level.camera, level.T_world_lidar, level.photometric_samples(rng),
                                           RenderConfig())

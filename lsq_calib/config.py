@@ -131,10 +131,12 @@ class ImageConfig:
         floor: smoothed, the field reads 0.73 px on a straight edge, so a threshold below that
         (0.4 px, what ``robust.f_scale`` gave at weight 100) puts every point in the Huber loss's
         linear part, where its curvature is 0 and the covariance gets no information from edges.
-    edge_loss : the robust loss of the edge term alone (a name of :mod:`lsq_calib.robust`:
-        ``"huber"``, ``"cauchy"``, ...), at the threshold ``edge_loss_px``; every other term
-        keeps ``robust.loss``. A redescending loss (``"cauchy"``) lets go of the LiDAR edge
-        points whose image edge Canny missed, which a Huber loss drags to whatever edge is near.
+    edge_loss : the robust loss of the edge term at the finest pyramid level (a name of
+        :mod:`lsq_calib.robust`: ``"huber"``, ``"cauchy"``, ...), at the threshold
+        ``edge_loss_px``; the coarser levels and every other term keep ``robust.loss``. A
+        redescending loss (``"cauchy"``) lets go of the LiDAR edge points whose image edge Canny
+        missed, which a Huber loss drags to whatever edge is near; at the coarse levels, 2 deg
+        from the truth, it lets go of the far points too and lost the traffic scene's basin.
     edge_min_cells : the edge term is used only when the LiDAR depth edges in view lie in at
         least this many world cells (of ``covariance.cell_m``); otherwise it is switched off and
         the result records that decision.

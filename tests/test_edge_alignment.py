@@ -324,9 +324,9 @@ def test_on_surface_puts_a_grazed_top_face_edge_on_the_face_and_leaves_a_facing_
 
 
 @pytest.mark.parametrize("loss", ["huber", "cauchy"])
-def test_image_edge_loss_is_the_edge_terms_loss_and_no_other(loss):
-    """``image.edge_loss`` sets the robust loss of the edge term (at the ``edge_loss_px``
-    threshold); ``robust.loss`` stays that of every other term."""
+def test_image_edge_loss_is_the_edge_terms_loss_at_the_finest_level(loss):
+    """``image.edge_loss`` sets the robust loss of the edge term at the finest level (at the
+    ``edge_loss_px`` threshold); the coarser levels, and every other term, keep ``robust.loss``."""
     from dataclasses import replace
     from types import SimpleNamespace
 
@@ -339,11 +339,15 @@ def test_image_edge_loss_is_the_edge_terms_loss_and_no_other(loss):
     data = SimpleNamespace(camera=CAMERA, T_world_lidar={0: np.eye(4)}, frames=np.array([0]), grays={},
                            edges={0: (points, edges)}, edge_term=True)
     config = replace(CalibrationConfig(), image=ImageConfig(edge_loss=loss), robust=RobustConfig(loss="soft_l1"))
-    terms = level_terms(LevelData(data, SimpleNamespace(scale=1.0)), None, config, np.eye(4),  # type: ignore[arg-type]
-                        np.random.default_rng(0))
-    term = terms[EDGE_ALIGNMENT]
+
+    def edge_term(scale):
+        return level_terms(LevelData(data, SimpleNamespace(scale=scale)), None, config, np.eye(4),  # type: ignore
+                           np.random.default_rng(0))[EDGE_ALIGNMENT]
+
+    term = edge_term(1.0)
     assert term.loss == loss
     assert np.isclose(term.f_scale, np.sqrt(config.image.weight_edge) * config.image.edge_loss_px / SIGMA_EDGE_PX)
+    assert [edge_term(s).loss for s in config.schedule.pyramid_scales[:-1]] == ["soft_l1"] * 2
     assert CalibrationConfig().image.edge_loss == "huber"
     with pytest.raises(ConfigError, match="image.edge_loss"):
         ImageConfig(edge_loss="tukey")
