@@ -109,6 +109,10 @@ class Lens:
         lens = cls(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(width), int(height), model,
                    tuple(float(x) for x in d), float(max_fov_deg))
         lens.pinhole_camera().validate(source)
+        try:
+            lens.undistorted_camera()  # (cached) a lens no pinhole fits is refused here, naming the source
+        except InputError as exc:
+            raise InputError(source, exc.problem) from None
         return lens
 
     # ----------------------------------------------------------------- properties
@@ -243,7 +247,8 @@ def _undistorted_camera(lens: Lens) -> Camera:
     while not lens._maps_inside(scaled(high)):
         high *= 2.0
         if high > 1e3:
-            raise InputError(f"{lens.model} lens", "no pinhole of its size maps inside the image: check the coefficients")
+            raise InputError(f"{lens.model} lens", f"distortion {list(lens.coefficients)}: no pinhole of the image's "
+                             "size maps inside it (the model folds back near the centre); check the coefficients")
     if lens._maps_inside(scaled(low)):
         return scaled(low)
     for _ in range(40):  # ... for which every border pixel still lands inside the recorded image
