@@ -25,7 +25,7 @@ from __future__ import annotations
 import functools
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +49,20 @@ MODEL_ALIASES: dict[str, str] = {
 
 #: default widest horizontal field of view of the undistorted pinhole, degrees
 DEFAULT_MAX_FOV_DEG = 120.0
+
+
+def equidistant_radius(theta: np.ndarray, k) -> np.ndarray:
+    """Normalised image radius of rays ``theta`` (rad) off axis through an equidistant lens with
+    coefficients ``k`` (k1..k4): ``theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8)``."""
+    t2 = theta * theta
+    return theta * (1 + t2 * (k[0] + t2 * (k[1] + t2 * (k[2] + t2 * k[3]))))
+
+
+def border_pixels(width: int, height: int) -> np.ndarray:
+    """(2 (W + H), 2) the centres of an image's border pixels (corners twice), ``(u, v)``."""
+    u, v = np.arange(width, dtype=float), np.arange(height, dtype=float)
+    return np.concatenate([np.column_stack([u, np.zeros(width)]), np.column_stack([u, np.full(width, height - 1.0)]),
+                           np.column_stack([np.zeros(height), v]), np.column_stack([np.full(height, width - 1.0), v])])
 
 
 def canonical_model(name: str, source: str | Path) -> str:
@@ -160,9 +174,7 @@ class Lens:
         if self.is_fisheye:  # (OpenCV's fisheye.projectPoints folds points behind the camera forward)
             rho = np.hypot(p[:, 0], p[:, 1])
             theta = np.arctan2(rho, p[:, 2])
-            t2 = theta * theta
-            k = self.coefficients
-            rd = theta * (1 + t2 * (k[0] + t2 * (k[1] + t2 * (k[2] + t2 * k[3]))))
+            rd = equidistant_radius(theta, self.coefficients)
             with np.errstate(invalid="ignore", divide="ignore"):
                 scale = np.where(rho > 1e-300, rd / np.maximum(rho, 1e-300), 1.0 / np.where(p[:, 2] > 0, p[:, 2], np.nan))
             return np.column_stack([self.fx * p[:, 0] * scale + self.cx, self.fy * p[:, 1] * scale + self.cy])
@@ -188,7 +200,7 @@ class Lens:
             theta = rd.copy()
             for _ in range(iterations):
                 t2 = theta * theta
-                f = theta * (1 + t2 * (k[0] + t2 * (k[1] + t2 * (k[2] + t2 * k[3])))) - rd
+                f = equidistant_radius(theta, k) - rd
                 df = 1 + t2 * (3 * k[0] + t2 * (5 * k[1] + t2 * (7 * k[2] + t2 * 9 * k[3])))
                 theta = theta - f / df
             with np.errstate(invalid="ignore", divide="ignore"):
@@ -211,10 +223,7 @@ class Lens:
     def _maps_inside(self, camera: Camera) -> bool:
         """Every border pixel of ``camera`` maps inside the recorded image, and radially outwards
         (the distortion polynomial does not fold back)."""
-        w, h = camera.width, camera.height
-        u, v = np.arange(w, dtype=float), np.arange(h, dtype=float)
-        border = np.concatenate([np.column_stack([u, np.zeros(w)]), np.column_stack([u, np.full(w, h - 1.0)]),
-                                 np.column_stack([np.zeros(h), v]), np.column_stack([np.full(h, w - 1.0), v])])
+        border = border_pixels(camera.width, camera.height)
         p = camera.unproject(border, np.ones(len(border)))
         # along each border ray from the axis the recorded radius must grow (no fold-back)
         t = np.linspace(0.05, 1.0, 20)
@@ -303,14 +312,11 @@ def lens_within(camera: Camera, model: str, coefficients, tolerance: float = 1e-
     every pixel looks inside ``camera``'s view: ``camera``'s focal lengths scaled by the smallest
     factor (to ``tolerance``) that allows it. For re-distorting pinhole images (:func:`distort_image`)
     without blank pixels: tests, and the benchmark on real rectified data."""
-    u, v = np.arange(camera.width, dtype=float), np.arange(camera.height, dtype=float)
-    border = np.concatenate([np.column_stack([u, np.zeros_like(u)]), np.column_stack([u, np.full_like(u, camera.height - 1)]),
-                             np.column_stack([np.zeros_like(v), v]), np.column_stack([np.full_like(v, camera.width - 1), v])])
+    border = border_pixels(camera.width, camera.height)
+    base = Lens.from_K(camera.K, camera.width, camera.height, model, coefficients)  # checked once
 
     def lens(scale: float) -> Lens:
-        K = camera.K
-        K[0, 0], K[1, 1] = K[0, 0] * scale, K[1, 1] * scale
-        return Lens.from_K(K, camera.width, camera.height, model, coefficients)
+        return replace(base, fx=camera.fx * scale, fy=camera.fy * scale)
 
     def inside(scale: float) -> bool:
         rays = lens(scale).rays(border)
@@ -326,7 +332,7 @@ def lens_within(camera: Camera, model: str, coefficients, tolerance: float = 1e-
     while high - low > tolerance:
         mid = 0.5 * (low + high)
         low, high = (low, mid) if inside(mid) else (mid, high)
-    return lens(high)
+    return Lens.from_K(lens(high).K, camera.width, camera.height, model, coefficients)
 
 
 # --------------------------------------------------------------------------------------- files

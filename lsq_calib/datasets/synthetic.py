@@ -57,7 +57,7 @@ import numpy as np
 from ..camera import Camera
 from ..errors import ConfigError, InputError
 from ..geometry import is_rigid, se3_inverse
-from ..lens import Lens, lens_to_dict
+from ..lens import Lens, equidistant_radius, lens_to_dict
 from .base import Sequence
 from .io import write_poses_txt
 from .synthetic_scene import (
@@ -369,7 +369,7 @@ def fisheye_lens(width: int) -> Lens:
     height = width // 2
     theta = np.pi / 2
     k = FISHEYE_COEFFICIENTS
-    radius = theta * (1 + k[0] * theta**2 + k[1] * theta**4 + k[2] * theta**6 + k[3] * theta**8)
+    radius = float(equidistant_radius(np.array(theta), k))
     f = _roundtrip(np.array([(width / 2) / radius]))[0]
     K = np.array([[f, 0.0, (width - 1) / 2], [0.0, f, (height - 1) / 2], [0.0, 0.0, 1.0]])
     return Lens.from_K(K, width, height, "equidistant", k)
