@@ -53,6 +53,10 @@ class ScheduleConfig:
         than this since the last geometry fit, degrees.
     tol_rotation_deg, tol_translation_m : a round whose extrinsic update is below both ends the
         level (deg, m at the finest level; divided by the scale at coarser ones).
+    step_tol_fraction : an image or edges stage ends before its iteration cap after two accepted
+        LM steps in a row that turn and move the extrinsic by less than this fraction of
+        ``tol_rotation_deg`` and ``tol_translation_m`` (scaled as they are) while the cost falls
+        by less than 1e-5 of itself. 0: every stage runs to its cap.
     decoupled : gradient decoupling: geometry fitted to depth only, appearance and extrinsic to
         the image terms with the geometry fixed. ``False``: one joint LM over every block and
         every term per round (the paper's "Base").
@@ -69,6 +73,7 @@ class ScheduleConfig:
     geometry_refit_deg: float = 0.05
     tol_rotation_deg: float = 0.01
     tol_translation_m: float = 0.002
+    step_tol_fraction: float = 0.1
     decoupled: bool = True
     joint_iterations: int = 10
 
@@ -86,6 +91,8 @@ class ScheduleConfig:
                and self.keyframe_min_motion_m >= 0, "a number >= 0", self.keyframe_min_motion_m)
         for name in ("geometry_refit_deg", "tol_rotation_deg", "tol_translation_m"):
             _check("schedule", name, _finite(getattr(self, name)), "a finite number", getattr(self, name))
+        _check("schedule", "step_tol_fraction", _finite(self.step_tol_fraction) and self.step_tol_fraction >= 0,
+               "a number >= 0", self.step_tol_fraction)
         _check("schedule", "decoupled", isinstance(self.decoupled, bool), "true or false", self.decoupled)
 
 

@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numba as nb
 import numpy as np
@@ -568,6 +568,24 @@ def _pair_lists(vis: _Visible, camera: Camera, px: np.ndarray | None, py: np.nda
     return start, gauss, px, py
 
 
+@dataclass(frozen=True)
+class RenderPass:
+    """A forward render at pixel samples and the state its Jacobians need (:func:`render_pass`).
+
+    ``output`` holds the rendered values (no Jacobians); :func:`render_jacobians` adds them
+    without rendering again, so a caller that renders a trial point and then needs Jacobians
+    there (an accepted LM step) renders it once.
+    """
+
+    output: RenderOutput
+    T_cam_world: np.ndarray
+    frame_index: int | None
+    n_samples: int
+    gain: float
+    bias: float
+    state: tuple | None  # (vis, start, gauss, n_used, pair_a, px, py, feat, col_raw); None: nothing visible
+
+
 def render(
     proxy,
     camera: Camera,
@@ -601,9 +619,22 @@ def render(
     -------
     RenderOutput
     """
+    _check_names(blocks, outputs)
+    rendered = render_pass(proxy, camera, T_cam_world, pixels, frame_index, config)
+    if not want_jacobians:
+        return rendered.output
+    return render_jacobians(rendered, proxy, camera, config, blocks, outputs)
+
+
+def _check_names(blocks: tuple[str, ...], outputs: tuple[str, ...]) -> None:
     bad = [b for b in blocks if b not in ALL_BLOCKS] + [o for o in outputs if o not in OUTPUTS]
     if bad:
         raise ConfigError(f"unknown Jacobian blocks/outputs {bad}; blocks are {ALL_BLOCKS}, outputs {OUTPUTS}")
+
+
+def render_pass(proxy, camera: Camera, T_cam_world: np.ndarray, pixels: np.ndarray | None = None,
+                frame_index: int | None = None, config: RenderConfig = RenderConfig()) -> RenderPass:
+    """The forward render of :func:`render` (same parameters), kept for :func:`render_jacobians`."""
     T_cam_world = np.asarray(T_cam_world, dtype=float)
     if T_cam_world.shape != (4, 4) or not np.all(np.isfinite(T_cam_world)):
         raise ConfigError("T_cam_world must be a finite 4x4 transform")
@@ -624,24 +655,37 @@ def render(
 
     vis = _project_visible(proxy, camera, T_cam_world, config, pixels if n_s else None)
     if n_s == 0 or vis.ids.size == 0:
-        return _empty_output(proxy, n_s, n_c, bias, want_jacobians, blocks, outputs)
+        return RenderPass(_empty_output(proxy, n_s, n_c, bias, False, (), ()), T_cam_world, frame_index, n_s,
+                          gain, bias, None)
     px = None if pixels is None else np.ascontiguousarray(pixels[:, 0])
     py = None if pixels is None else np.ascontiguousarray(pixels[:, 1])
     start, gauss, px, py = _pair_lists(vis, camera, px, py, config)
     feat = np.ascontiguousarray(proxy.colors[vis.ids], dtype=float)
     packed, pair_a = _composite(start, gauss, px, py, vis.gd, feat, config.alpha_max, config.transmittance_min)
-    col_raw = packed[:, :n_c]
+    col_raw = np.ascontiguousarray(packed[:, :n_c])
     dep, idep, acc = packed[:, n_c].copy(), packed[:, n_c + 1].copy(), packed[:, n_c + 2].copy()
     n_used = packed[:, n_c + 3].astype(np.int64)
     n_visible = int(_touched(gauss, vis.ids.size).sum())
-    color = col_raw * gain + bias
-    col_raw = np.ascontiguousarray(col_raw)
-    pose_j: dict[str, np.ndarray] = {}
-    param_j: dict[str, sp.csr_matrix] = {}
-    if want_jacobians and outputs:
-        pose_j, param_j = _jacobians(proxy, camera, T_cam_world, config, vis, start, gauss, n_used, pair_a, px, py,
-                                     feat, col_raw, dep, idep, acc, gain, frame_index, blocks, outputs)
-    return RenderOutput(color, dep, idep, acc, int(gauss.size), int(n_used.sum()), n_visible, pose_j, param_j)
+    output = RenderOutput(col_raw * gain + bias, dep, idep, acc, int(gauss.size), int(n_used.sum()), n_visible)
+    return RenderPass(output, T_cam_world, frame_index, n_s, gain, bias,
+                      (vis, start, gauss, n_used, pair_a, px, py, feat, col_raw))
+
+
+def render_jacobians(rendered: RenderPass, proxy, camera: Camera, config: RenderConfig = RenderConfig(),
+                     blocks: tuple[str, ...] = ALL_BLOCKS, outputs: tuple[str, ...] = OUTPUTS) -> RenderOutput:
+    """:func:`render`'s output with Jacobians, from the forward pass ``rendered`` of the same
+    ``proxy``, ``camera`` and ``config`` (nothing is rendered again)."""
+    _check_names(blocks, outputs)
+    out = rendered.output
+    if rendered.state is None:
+        return _empty_output(proxy, rendered.n_samples, proxy.colors.shape[1], rendered.bias, True, blocks, outputs)
+    if not outputs:
+        return out
+    vis, start, gauss, n_used, pair_a, px, py, feat, col_raw = rendered.state
+    pose_j, param_j = _jacobians(proxy, camera, rendered.T_cam_world, config, vis, start, gauss, n_used, pair_a, px,
+                                 py, feat, col_raw, out.depth, out.inv_depth, out.alpha, rendered.gain,
+                                 rendered.frame_index, blocks, outputs)
+    return replace(out, pose_jacobians=pose_j, param_jacobians=param_j)
 
 
 def _empty_output(proxy, n_s, n_c, bias, want_jacobians, blocks, outputs) -> RenderOutput:

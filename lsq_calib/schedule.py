@@ -6,7 +6,8 @@ Gradient decoupling as block-coordinate Levenberg-Marquardt::
         edges-only level: T_cam_lidar turned about the camera centre to fit the edge term; next level
         for each round (at most ``max_rounds``):
             geometry              <- LM on sparse [+ dense] inverse depth   (extrinsic, appearance fixed)
-            appearance, extrinsic <- LM on the image terms, Schur on the extrinsic (geometry fixed)
+            appearance, extrinsic <- LM on the image terms, Schur on the extrinsic (geometry fixed),
+                                     until the extrinsic steps fall below tolerances in deg and m
             stop the level when the extrinsic moved less than the tolerances
 
 A :class:`Stage` names the residual terms it builds, the parameter blocks it optimises and its
@@ -16,7 +17,7 @@ each round is one joint stage over every block and term (the paper's "Base").
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 from .config import CalibrationConfig
@@ -89,10 +90,26 @@ def edges_only(config: CalibrationConfig, scale: float, edge_term: bool = True) 
             and scale < max(s.pyramid_scales))
 
 
-def image_stage_options(config: CalibrationConfig) -> SolverOptions:
-    """Options of an appearance + extrinsic stage: the appearance eliminated by a Schur complement."""
-    return SolverOptions(max_iterations=config.schedule.image_iterations, schur_block=EXTRINSIC, keep_jacobian=True,
-                         min_diagonal=MIN_DIAGONAL)
+#: relative cost decrease below which a small extrinsic step counts towards ending a stage
+STEP_RELATIVE_COST = 1e-5
+
+
+def with_step_rule(options: SolverOptions, config: CalibrationConfig, scale: float) -> SolverOptions:
+    """``options`` with the solver's unit-tolerance stopping rule on the extrinsic at ``scale``:
+    steps below ``schedule.step_tol_fraction`` of the level's round tolerances (unchanged at 0)."""
+    s = config.schedule
+    fraction = s.step_tol_fraction * max(s.pyramid_scales) / scale
+    if fraction <= 0 or s.tol_rotation_deg <= 0 or s.tol_translation_m <= 0:
+        return options
+    return replace(options, step_block=EXTRINSIC, step_rotation_deg=fraction * s.tol_rotation_deg,
+                   step_translation_m=fraction * s.tol_translation_m, step_relative_cost=STEP_RELATIVE_COST)
+
+
+def image_stage_options(config: CalibrationConfig, scale: float) -> SolverOptions:
+    """Options of an appearance + extrinsic stage at ``scale``: the appearance eliminated by a
+    Schur complement, the stage ended by :func:`with_step_rule`."""
+    return with_step_rule(SolverOptions(max_iterations=config.schedule.image_iterations, schur_block=EXTRINSIC,
+                                        keep_jacobian=True, min_diagonal=MIN_DIAGONAL), config, scale)
 
 
 def _geometry_options(max_iterations: int) -> SolverOptions:
@@ -100,8 +117,8 @@ def _geometry_options(max_iterations: int) -> SolverOptions:
                          min_diagonal=MIN_DIAGONAL, initial_lambda=GEOMETRY_INITIAL_LAMBDA)
 
 
-def round_stages(config: CalibrationConfig, edge_term: bool) -> tuple[Stage, ...]:
-    """The stages of one round of a full level."""
+def round_stages(config: CalibrationConfig, edge_term: bool, scale: float) -> tuple[Stage, ...]:
+    """The stages of one round of a full level at ``scale``."""
     s = config.schedule
     image_terms: tuple[str, ...] = (PHOTOMETRIC,) if config.experimental.rendered_photometric else (PHOTOMETRIC, EXPOSURE_GAUGE)
     if edge_term:
@@ -112,7 +129,7 @@ def round_stages(config: CalibrationConfig, edge_term: bool) -> tuple[Stage, ...
                       _geometry_options(s.joint_iterations), warmup="first_round"),)
     return (Stage("geometry", depth_terms, tuple(GEOMETRY_BLOCKS), _geometry_options(s.geometry_iterations),
                   refit_deg=s.geometry_refit_deg),
-            Stage("appearance+extrinsic", image_terms, (EXTRINSIC, *APPEARANCE_BLOCKS), image_stage_options(config)))
+            Stage("appearance+extrinsic", image_terms, (EXTRINSIC, *APPEARANCE_BLOCKS), image_stage_options(config, scale)))
 
 
 def build_schedule(config: CalibrationConfig, edge_term: bool = True) -> tuple[Level, ...]:
@@ -130,11 +147,12 @@ def build_schedule(config: CalibrationConfig, edge_term: bool = True) -> tuple[L
             # rotation about the camera centre only: a translation step here ran 0.3-0.5 m the wrong
             # way (along the optical axis) on the KITTI sample and on the synthetic default
             stage = Stage("edges", (EDGE_ALIGNMENT,), (EXTRINSIC,),
-                          SolverOptions(max_iterations=s.image_iterations, min_diagonal=MIN_DIAGONAL),
+                          with_step_rule(SolverOptions(max_iterations=s.image_iterations, min_diagonal=MIN_DIAGONAL),
+                                         config, scale),
                           rotation_only=True)
             levels.append(Level(index, scale, (stage,), 1, None, None))
         else:
-            levels.append(Level(index, scale, round_stages(config, edge_term), s.max_rounds, tol_r, tol_t))
+            levels.append(Level(index, scale, round_stages(config, edge_term, scale), s.max_rounds, tol_r, tol_t))
     return tuple(levels)
 
 

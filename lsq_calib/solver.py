@@ -42,6 +42,9 @@ symmetric ordering) or Jacobi-preconditioned CG.
 Stopping rules follow ``scipy.optimize.least_squares`` (``method="trf"``): ``gtol`` on
 ``||g||_inf``, ``ftol`` on ``dF < ftol F`` with ``ratio > 0.25``, ``xtol`` on
 ``||dx|| < xtol (xtol + ||x||)``; status codes and messages are in :data:`STATUS_MESSAGES`.
+A rule in units can stop a run earlier: consecutive accepted steps that turn and move one SE(3)
+block (``SolverOptions.step_block``) by less than a stated angle and distance while the cost
+falls by less than a stated fraction.
 """
 from __future__ import annotations
 
@@ -76,10 +79,12 @@ STATUS_MESSAGES: Mapping[int, str] = MappingProxyType(
         2: "`ftol` termination condition is satisfied.",
         3: "`xtol` termination condition is satisfied.",
         4: "Both `ftol` and `xtol` termination conditions are satisfied.",
+        5: "The step of `step_block` and the relative cost decrease stayed below their tolerances.",
     }
 )
-"""Status code -> message, in scipy's vocabulary. ``solve`` raises :class:`ConfigError` on
-improper input instead of returning -1; the code is listed so the table matches scipy's."""
+"""Status code -> message, in scipy's vocabulary (5 is ours: the unit-tolerance rule of
+:class:`SolverOptions`). ``solve`` raises :class:`ConfigError` on improper input instead of
+returning -1; the code is listed so the table matches scipy's."""
 
 # factorize_spd eliminates up to _MAX_DENSE_ROWS rows with more than this fraction of nonzeros first.
 _DENSE_ROW_FRACTION = 0.05
@@ -295,6 +300,13 @@ class SolverOptions:
         eliminated by the Schur complement in each step.
     keep_jacobian : store the final whitened, IRLS-weighted Jacobian in the result (needed by
         the sandwich covariance); costs memory ~ nnz(J).
+    step_block : an optimised SE(3) block (tangent ``[rho (m), phi (rad)]``) whose step the
+        unit-tolerance rule measures (``None``: no such rule).
+    step_rotation_deg, step_translation_m, step_relative_cost : the rule's tolerances. An accepted
+        step whose rotation ``|phi|`` and translation ``|rho|`` of ``step_block`` and relative cost
+        decrease ``dF / F`` are all below them counts; ``step_patience`` such steps in a row stop
+        the run (status 5). A rejected step resets the count: its damped, shortened step says
+        nothing about the minimum being reached.
     """
 
     max_iterations: int = 100
@@ -318,6 +330,11 @@ class SolverOptions:
     block_diagonal_max: int = 64
     schur_block: str | None = None
     keep_jacobian: bool = False
+    step_block: str | None = None
+    step_rotation_deg: float = 0.0
+    step_translation_m: float = 0.0
+    step_relative_cost: float = 0.0
+    step_patience: int = 2
 
     def validate(self) -> None:
         """Raise ConfigError on an inconsistent setting."""
@@ -344,6 +361,12 @@ class SolverOptions:
             raise ConfigError("linear_solver 'cgnr' (matrix-free) cannot be combined with schur_block")
         if not (0 < self.min_diagonal <= self.max_diagonal):
             raise ConfigError("need 0 < min_diagonal <= max_diagonal")
+        for name in ("step_rotation_deg", "step_translation_m", "step_relative_cost"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ConfigError(f"{name} must be a finite number >= 0, got {v}")
+        if self.step_patience < 1:
+            raise ConfigError(f"step_patience must be >= 1, got {self.step_patience}")
 
 
 @dataclass(frozen=True)
@@ -733,6 +756,8 @@ class _CompiledProblem:
         self.index = {name: i for i, name in enumerate(self.optimize)}
         if options.schur_block is not None and options.schur_block not in self.index:
             raise ConfigError(f"schur_block {options.schur_block!r} is not among the optimised blocks {list(self.optimize)}")
+        if options.step_block is not None and options.step_block not in self.index:
+            raise ConfigError(f"step_block {options.step_block!r} is not among the optimised blocks {list(self.optimize)}")
         self.term_names: list[str] = []
         self.term_active: list[tuple[int, ...]] = []
         for i, term in enumerate(self.terms):
@@ -1011,7 +1036,14 @@ class _StepSolver:
             (n, n), matvec=lambda v: self.problem.hess_vec(self.lin, v) + damp * v, dtype=float
         )
         M = scipy.sparse.linalg.LinearOperator((n, n), matvec=lambda v: v / (self.H_diag + damp), dtype=float)
-        x, info = scipy.sparse.linalg.cg(A, self.g, rtol=opt.cg_rtol, maxiter=opt.cg_maxiter or 10 * n, M=M)
+        count = [0]
+
+        def counted(_: np.ndarray) -> None:
+            count[0] += 1
+
+        x, info = scipy.sparse.linalg.cg(A, self.g, rtol=opt.cg_rtol, maxiter=opt.cg_maxiter or 10 * n, M=M,
+                                         callback=counted)
+        logger.debug("CG: %d iteration(s) for %d unknowns (%s)", count[0], n, "converged" if info == 0 else "at maxiter")
         if info < 0:
             raise np.linalg.LinAlgError(f"CG breakdown (info {info})")
         return x
@@ -1135,7 +1167,15 @@ def _iterate(problem: _CompiledProblem, opt_blocks: list[ParameterBlock], state:
     def x_norm(xv: Mapping[str, np.ndarray]) -> float:
         return float(np.sqrt(sum(b.manifold.norm(xv[b.name]) ** 2 for b in opt_blocks)))
 
+    def block_step(dx: np.ndarray) -> tuple[float, float]:
+        """(deg, m) that ``dx`` turns and moves ``opt.step_block`` by."""
+        i = problem.index[cast(str, opt.step_block)]
+        d = dx[problem.offsets[i] : problem.offsets[i + 1]]
+        rho, phi = (np.zeros(3), d) if d.size == 3 else (d[:3], d[3:])  # a rotation-only block: phi
+        return float(np.degrees(np.linalg.norm(phi))), float(np.linalg.norm(rho))
+
     step_solver: _StepSolver | None = None
+    small_steps = 0
     while True:
         lin = state.lin
         assert lin.g is not None  # the iterate is linearised with Jacobians
@@ -1173,6 +1213,12 @@ def _iterate(problem: _CompiledProblem, opt_blocks: list[ParameterBlock], state:
         )
         ftol_ok = actual < opt.ftol * lin.cost and ratio > 0.25
         xtol_ok = step_norm < opt.xtol * (opt.xtol + x_norm(state.x))
+        if opt.step_block is not None:
+            deg, metres = block_step(dx)
+            small = deg < opt.step_rotation_deg and metres < opt.step_translation_m and actual < opt.step_relative_cost * lin.cost
+            small_steps = small_steps + 1 if accepted and small else 0
+            logger.debug("LM iteration %d: %s step %.2e deg / %.2e m, relative cost decrease %.2e", it,
+                         opt.step_block, deg, metres, actual / lin.cost if lin.cost > 0 else 0.0)
         if accepted:
             state.x = x_trial
             state.lin = problem.evaluate(state.x, True, None, f"LM iteration {it} (accepted point)")
@@ -1185,6 +1231,8 @@ def _iterate(problem: _CompiledProblem, opt_blocks: list[ParameterBlock], state:
             return 2
         if xtol_ok:
             return 3
+        if small_steps >= opt.step_patience:
+            return 5
 
 
 def _solve_result(problem: _CompiledProblem, blocks: Mapping[str, ParameterBlock], state: _LMState, status: int,

@@ -32,7 +32,7 @@ def tiny(tiny_scene):
 def test_geometry_stage_lowers_the_depth_cost(tiny) -> None:
     seq, config, proxy, level, blocks = tiny
     terms = C.depth_terms(level, proxy, seq.T_cam_lidar_gt, config, with_dense=False, rng=np.random.default_rng(0))
-    geometry = S.round_stages(config, edge_term=True)[0]
+    geometry = S.round_stages(config, edge_term=True, scale=1.0)[0]
     assert geometry.name == "geometry" and geometry.blocks == GEOMETRY_BLOCKS
     res = solve(terms, blocks, list(geometry.blocks), replace(geometry.options, max_iterations=4))
     assert sum(it.accepted for it in res.iterations) >= 2
@@ -103,8 +103,31 @@ def test_configuration_is_small_and_documented() -> None:
     from lsq_calib import config as cfg
 
     names = cfg.user_fields()
-    assert len(names) <= 36, names  # 36: image.edge_loss (the edge term's own robust loss, 2026-12-17)
+    assert len(names) <= 37, names  # 37: schedule.step_tol_fraction (stages end by unit tolerances, 2026-12-17)
     for dotted in names:
         group, _, name = dotted.rpartition(".")
         owner = getattr(CalibrationConfig(), group) if group else CalibrationConfig()
         assert name in (type(owner).__doc__ or ""), dotted
+
+
+def test_image_and_edge_stages_end_by_unit_tolerances_scaled_with_the_level() -> None:
+    """A fraction of the round tolerances, in deg and m, divided by the scale at coarser levels;
+    ``step_tol_fraction: 0`` runs every stage to its cap; geometry stages keep their cap."""
+    config = CalibrationConfig()
+    s = config.schedule
+    levels = S.build_schedule(config)
+    for level in levels:
+        for stage in level.stages:
+            o = stage.options
+            if stage.name == "geometry":
+                assert o.step_block is None
+                continue
+            assert o.step_block == EXTRINSIC and o.step_relative_cost == S.STEP_RELATIVE_COST
+            factor = s.step_tol_fraction * max(s.pyramid_scales) / level.scale
+            assert o.step_rotation_deg == pytest.approx(factor * s.tol_rotation_deg)
+            assert o.step_translation_m == pytest.approx(factor * s.tol_translation_m)
+    assert levels[-1].stages[-1].options.step_rotation_deg == pytest.approx(0.001)
+    off = replace(config, schedule=replace(s, step_tol_fraction=0.0))
+    assert all(stage.options.step_block is None for level in S.build_schedule(off) for stage in level.stages)
+    with pytest.raises(ConfigError, match="step_tol_fraction"):
+        ScheduleConfig(step_tol_fraction=-1.0)

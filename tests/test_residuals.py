@@ -205,6 +205,28 @@ def test_active_restricts_the_returned_jacobians(rng, kind):
     np.testing.assert_array_equal(dense(J_one["log_scales"]), dense(J_all["log_scales"]))
 
 
+@pytest.mark.parametrize("kind", ["sparse", "dense"])
+def test_a_point_rendered_once_gives_the_jacobians_of_a_fresh_render(rng, kind):
+    """The forward passes of the last point are reused for its Jacobians (an accepted LM trial),
+    with the numbers of a block that never saw the point; a new point is rendered anew."""
+    block, values = make_block(kind, rng)
+    names = set(block.parameter_names)
+    r_trial, _ = block.evaluate(values, False, names)
+    r, J = block.evaluate(values, True, names)
+    fresh = type(block).__new__(type(block))
+    fresh.__dict__.update(block.__dict__, _passes=None, _cache=None)
+    r_ref, J_ref = fresh.evaluate(values, True, names)
+    np.testing.assert_array_equal(r, r_trial)
+    np.testing.assert_array_equal(r, r_ref)
+    for name in J_ref:
+        np.testing.assert_array_equal(dense(J[name]), dense(J_ref[name]))
+    moved = dict(values, means=values["means"] + 0.01)
+    r_moved, _ = block.evaluate(moved, True, names)
+    r_moved_ref, _ = fresh.evaluate(moved, False, names)
+    np.testing.assert_array_equal(r_moved, r_moved_ref)
+    assert not np.array_equal(r_moved, r)
+
+
 def test_parameter_names():
     assert PROXY_BLOCKS == GEOMETRY_BLOCKS + APPEARANCE_BLOCKS
     assert SparseDepthResidual.parameter_names == (EXTRINSIC,) + GEOMETRY_BLOCKS

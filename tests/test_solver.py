@@ -9,7 +9,7 @@ import scipy.sparse as sp
 from scipy.optimize import least_squares
 
 from lsq_calib.errors import ConfigError, DivergedError
-from lsq_calib.geometry import is_rigid, se3_exp, se3_from_rt, transform_points
+from lsq_calib.geometry import is_rigid, se3_exp, se3_from_rt, se3_log, transform_points
 from lsq_calib.solver import (
     SE3,
     STATUS_MESSAGES,
@@ -384,7 +384,7 @@ def linear_block(rng: np.random.Generator, m: int = 40, n: int = 3) -> FunctionB
 
 
 def test_status_table_is_scipys() -> None:
-    assert set(STATUS_MESSAGES) == {-1, 0, 1, 2, 3, 4}
+    assert set(STATUS_MESSAGES) == {-1, 0, 1, 2, 3, 4, 5}
     for code in (1, 2, 3, 4):
         assert STATUS_MESSAGES[code].startswith("`") or "Both" in STATUS_MESSAGES[code]
 
@@ -433,6 +433,28 @@ def test_status_ftol_and_xtol(rng: np.random.Generator) -> None:
     x0 = {"a": p[:2] * 1.001, "k": p[2:]}
     res = solve([Term(curve_block(t, y))], x0, ["a", "k"], SolverOptions(ftol=1e-2, xtol=1e-2, gtol=0))
     assert res.status == 4 and res.n_iterations == 1
+
+
+def test_unit_tolerance_rule_stops_a_robust_fit_early_at_the_same_pose(rng: np.random.Generator) -> None:
+    """A Huber fit with outliers converges linearly (IRLS); the rule on the pose step in deg and m
+    stops it (status 5) well before the iteration cap, at the pose the capped run reaches."""
+    block, T_true, _ = arrow_problem(rng, m=4000, n_app=200, k=10, noise=0.01)
+    block.y[rng.choice(4000, 400, replace=False)] += rng.normal(0, 0.5, 400)
+    x0 = {"T": ParameterBlock.se3("T", se3_exp(np.array([0.05, 0.0, -0.05, 0.02, 0.0, 0.01])) @ T_true),
+          "c": ParameterBlock("c", np.full(200, 0.5))}
+    term = Term(block, loss="huber", f_scale=0.02)
+    capped = solve([term], x0, ["T", "c"], SolverOptions(schur_block="T", max_iterations=60, ftol=0, xtol=0, gtol=0))
+    ruled = solve([term], x0, ["T", "c"], SolverOptions(schur_block="T", max_iterations=60, ftol=0, xtol=0, gtol=0,
+                                                       step_block="T", step_rotation_deg=1e-4,
+                                                       step_translation_m=1e-5, step_relative_cost=1e-6))
+    assert capped.status == 0 and ruled.status == 5 and ruled.success
+    assert ruled.n_iterations < capped.n_iterations
+    diff = se3_log(ruled.values["T"] @ np.linalg.inv(capped.values["T"]))
+    assert np.degrees(np.linalg.norm(diff[3:])) < 1e-3 and np.linalg.norm(diff[:3]) < 1e-4
+    with pytest.raises(ConfigError, match="step_block 'nope'"):
+        solve([term], x0, ["T", "c"], SolverOptions(step_block="nope"))
+    with pytest.raises(ConfigError, match="step_patience"):
+        solve([term], x0, ["T", "c"], SolverOptions(step_block="T", step_patience=0))
 
 
 def test_diverged_on_nan_residuals() -> None:

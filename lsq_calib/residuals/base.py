@@ -36,7 +36,7 @@ from ..camera import Camera
 from ..errors import ConfigError
 from ..geometry import se3_inverse
 from ..proxy import BLOCKS, GaussianProxy
-from ..render import RenderConfig, render
+from ..render import RenderConfig, RenderPass, render_jacobians, render_pass
 
 if TYPE_CHECKING:
     from ..solver import Jacobian
@@ -325,6 +325,8 @@ class VirtualInverseDepthResidual(RenderedResidual):
             if s.target.ndim != 1 or np.any(s.target <= 0):
                 raise ConfigError(f"frame {s.frame}: inverse-depth targets must be (P,) and > 0 (1/m)")
         self._cache: tuple | None = None
+        # the forward passes of the last point rendered, reused when its Jacobians follow
+        self._passes: tuple[tuple, list[RenderPass]] | None = None
 
     def _forward(self, values: Mapping[str, np.ndarray], want_jacobians: bool, active: AbstractSet[str]):
         """Render every sample set; returns (r (m,), jacobians, alpha (m,), depth (m,))."""
@@ -333,11 +335,17 @@ class VirtualInverseDepthResidual(RenderedResidual):
         blocks = self._render_blocks(active) if want_jacobians else ()
         want = bool(blocks)
         geo = [b for b in GEOMETRY_BLOCKS if b in blocks]
+        key = _value_key(values, self.parameter_names)
+        if self._passes is not None and _same_key(self._passes[0], key):
+            passes = self._passes[1]  # this point was rendered last (a trial step, now accepted)
+        else:
+            passes = [render_pass(proxy, self.camera, virtual_pose(T_cam_lidar, self.T_lidar_world[s.frame]), s.pixels,
+                                  None, self.render_config) for s in self.samples]
+        self._passes = (key, passes)
         rs, alphas, depths, parts = [], [], [], []
-        for s in self.samples:
-            T_cam_world_virtual = virtual_pose(T_cam_lidar, self.T_lidar_world[s.frame])
-            out = render(proxy, self.camera, T_cam_world_virtual, s.pixels, None, want, self.render_config,
-                         blocks, ("inv_depth",))
+        for s, rendered in zip(self.samples, passes):
+            out = (render_jacobians(rendered, proxy, self.camera, self.render_config, blocks, ("inv_depth",))
+                   if want else rendered.output)
             rs.append(out.inv_depth - s.target)
             alphas.append(out.alpha)
             depths.append(out.depth)
@@ -351,7 +359,7 @@ class VirtualInverseDepthResidual(RenderedResidual):
         names = ([EXTRINSIC] if "pose" in blocks else []) + geo
         jac = stack_jacobians(parts, names) if want else {}
         r, alpha, depth = np.concatenate(rs), np.concatenate(alphas), np.concatenate(depths)
-        self._cache = (_value_key(values, self.parameter_names), alpha, depth)
+        self._cache = (key, alpha, depth)
         return r, jac, alpha, depth
 
     def evaluate(self, values: Mapping[str, np.ndarray], want_jacobians: bool,
