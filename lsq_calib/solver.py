@@ -300,6 +300,11 @@ class SolverOptions:
         eliminated by the Schur complement in each step.
     keep_jacobian : store the final whitened, IRLS-weighted Jacobian in the result (needed by
         the sandwich covariance); costs memory ~ nnz(J).
+    max_step_extension : after an accepted step along which the cost fell faster than the
+        quadratic model predicted (IRLS weights overstate a robust loss's curvature, so its steps
+        come out short and convergence is linear), also try the step lengthened to the minimum of
+        the parabola through the two costs and the slope, at most this many times longer
+        (1: never); one more evaluation, kept only when it is lower.
     step_block : an optimised SE(3) block (tangent ``[rho (m), phi (rad)]``) whose step the
         unit-tolerance rule measures (``None``: no such rule).
     step_rotation_deg, step_translation_m, step_relative_cost : the rule's tolerances. An accepted
@@ -330,6 +335,7 @@ class SolverOptions:
     block_diagonal_max: int = 64
     schur_block: str | None = None
     keep_jacobian: bool = False
+    max_step_extension: float = 1.0
     step_block: str | None = None
     step_rotation_deg: float = 0.0
     step_translation_m: float = 0.0
@@ -365,6 +371,8 @@ class SolverOptions:
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ConfigError(f"{name} must be a finite number >= 0, got {v}")
+        if not (np.isfinite(self.max_step_extension) and self.max_step_extension >= 1):
+            raise ConfigError(f"max_step_extension must be a finite number >= 1, got {self.max_step_extension}")
         if self.step_patience < 1:
             raise ConfigError(f"step_patience must be >= 1, got {self.step_patience}")
 
@@ -1213,6 +1221,11 @@ def _iterate(problem: _CompiledProblem, opt_blocks: list[ParameterBlock], state:
         )
         ftol_ok = actual < opt.ftol * lin.cost and ratio > 0.25
         xtol_ok = step_norm < opt.xtol * (opt.xtol + x_norm(state.x))
+        if accepted and opt.max_step_extension > 1:
+            extended = _extended_step(problem, lin, state, dx, trial, retract, opt, it)
+            if extended is not None:
+                dx, x_trial, trial = extended
+                actual = lin.cost - trial.cost
         if opt.step_block is not None:
             deg, metres = block_step(dx)
             small = deg < opt.step_rotation_deg and metres < opt.step_translation_m and actual < opt.step_relative_cost * lin.cost
@@ -1233,6 +1246,33 @@ def _iterate(problem: _CompiledProblem, opt_blocks: list[ParameterBlock], state:
             return 3
         if small_steps >= opt.step_patience:
             return 5
+
+
+def _extended_step(problem: _CompiledProblem, lin: _Linearisation, state: _LMState, dx: np.ndarray,
+                   trial: _Linearisation, retract: Callable[[Mapping[str, np.ndarray], np.ndarray], dict[str, np.ndarray]],
+                   opt: SolverOptions, it: int) -> tuple[np.ndarray, dict[str, np.ndarray], _Linearisation] | None:
+    """A longer step along an accepted ``dx`` that the cost fell along by more than the model said.
+
+    The parabola through ``F(0)``, its slope ``s = g . dx`` and ``F(dx)`` has its minimum at
+    ``alpha = -s / (2 (F(dx) - F(0) - s))``; past 1.25 the point ``alpha dx`` (alpha at most
+    ``opt.max_step_extension``) is evaluated once and kept when its cost is lower. Returns
+    ``(alpha dx, point, its evaluation)`` or ``None``.
+    """
+    assert lin.g is not None
+    slope = float(lin.g @ dx)
+    curvature = trial.cost - lin.cost - slope
+    if slope >= 0:
+        return None
+    alpha = opt.max_step_extension if curvature <= 0 else min(-slope / (2.0 * curvature), opt.max_step_extension)
+    if alpha < 1.25:
+        return None
+    x_ext = retract(state.x, alpha * dx)
+    ext = problem.evaluate(x_ext, False, lin.w, f"LM iteration {it} (extended step)")
+    logger.debug("LM iteration %d: step extended x%.2f: cost %.6e -> %.6e, %s", it, alpha, trial.cost, ext.cost,
+                 "kept" if ext.cost < trial.cost else "dropped")
+    if not ext.cost < trial.cost:
+        return None
+    return alpha * dx, x_ext, ext
 
 
 def _solve_result(problem: _CompiledProblem, blocks: Mapping[str, ParameterBlock], state: _LMState, status: int,

@@ -457,6 +457,36 @@ def test_unit_tolerance_rule_stops_a_robust_fit_early_at_the_same_pose(rng: np.r
         solve([term], x0, ["T", "c"], SolverOptions(step_block="T", step_patience=0))
 
 
+class LocationBlock:
+    """``r_i = mu - y_i``: a robust location estimate, where IRLS converges linearly."""
+
+    parameter_names = ("mu",)
+
+    def __init__(self, y: np.ndarray) -> None:
+        self.y = y
+
+    def evaluate(self, values: Mapping[str, np.ndarray], want_jacobians: bool, active: set[str]):
+        r = values["mu"][0] - self.y
+        return r, ({"mu": np.ones((r.size, 1))} if want_jacobians and "mu" in active else {})
+
+
+def test_extended_steps_reach_the_same_minimum_in_far_fewer_iterations(rng: np.random.Generator) -> None:
+    """Most residuals in Huber's linear part: IRLS steps are short (the weights overstate the
+    curvature); lengthening them to the parabola's minimum keeps the minimum and cuts the
+    iterations and the evaluations."""
+    term = Term(LocationBlock(rng.exponential(1.0, 2000)), loss="huber", f_scale=0.05)
+    runs = [solve([term], {"mu": np.array([3.0])}, ["mu"],
+                  SolverOptions(max_iterations=200, ftol=1e-12, xtol=1e-12, max_step_extension=ext))
+            for ext in (1.0, 4.0)]
+    plain, extended = runs
+    assert plain.success and extended.success
+    assert extended.values["mu"][0] == pytest.approx(plain.values["mu"][0], abs=1e-5)
+    assert extended.cost <= plain.cost + 1e-9
+    assert 2 * extended.n_iterations < plain.n_iterations and 2 * extended.n_evaluations < plain.n_evaluations
+    with pytest.raises(ConfigError, match="max_step_extension"):
+        solve([term], {"mu": np.array([3.0])}, ["mu"], SolverOptions(max_step_extension=0.5))
+
+
 def test_diverged_on_nan_residuals() -> None:
     block = FunctionBlock(("x",), lambda v: np.array([v["x"][0], np.nan]), lambda v, a: {"x": np.ones((2, 1))})
     with pytest.raises(DivergedError, match="non-finite residual"):
