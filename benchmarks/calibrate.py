@@ -1,5 +1,6 @@
 """Benchmark calibrate() on five drives: per-run E_r, E_t, status and time, and per dataset the
-median, held against the targets of issue 16 (and of issue 5 before it).
+median, held against the targets of issue 16 (and of issue 5 before it) and, for the KITTI sample
+and the synthetic default, the recorded time and accuracy before the speed-up of issue 18.
 
 The datasets (``--dataset``, repeatable; default all five):
 
@@ -65,6 +66,15 @@ WRONG_E_R_DEG, WRONG_E_T_M = 0.5, 0.1
 KITTI_BEFORE_E_R_DEG, KITTI_BEFORE_E_T_M = 0.149, 0.031
 FLAGGED = ("failed", "poorly_constrained")
 
+#: Issue 18: median seconds per run before the speed-up, with the code of 2026-12-17 (commit
+#: d351536), the same starts (seed 0, 2 deg / 0.2 m, no axis-aligned) run alone on this 2-core
+#: machine: dataset -> (median time s, median E_r deg, median E_t m, runs)
+BASELINE = {
+    "kitti": (float("nan"), float("nan"), float("nan"), 5),
+    "synthetic": (float("nan"), float("nan"), float("nan"), 3),
+}
+SPEED_TARGET_S = {"kitti": 90.0}
+
 
 def verdict(ok: bool) -> str:
     return "met" if ok else "NOT met"
@@ -97,6 +107,28 @@ def print_phases(name: str, records: list[RunRecord], outside_runs_s: float) -> 
     names = list(dict.fromkeys(k for p in phases for k in p))
     medians = ", ".join(f"{k} {fmt(_median([p[k] for p in phases if k in p]), 1)}" for k in names)
     print(f"  time per phase (median s): {medians or 'none'}; dataset and odometry (once): {outside_runs_s:.1f} s")
+
+
+def print_baseline(name: str, records: list[RunRecord]) -> list[bool]:
+    """The median time and errors against the recorded :data:`BASELINE` (issue 18); returns the
+    speed target's outcome where the dataset has one."""
+    ok = [r for r in records if r.ok]
+    if name not in BASELINE or not ok:
+        return []
+    t0, e_r0, e_t0, n0 = BASELINE[name]
+    t, e_r, e_t = (_median([r.wall_time_s for r in ok]), _median([r.E_r_deg for r in ok]),
+                   _median([r.E_t_m for r in ok]))
+    print(f"  against the recorded baseline ({n0} runs of commit d351536): median time {fmt(t, 1)} s vs "
+          f"{fmt(t0, 1)} s (x{fmt(t / t0, 2)}), E_r {fmt(e_r)} vs {fmt(e_r0)} deg, E_t {fmt(e_t)} vs {fmt(e_t0)} m")
+    outcomes = []
+    if name in SPEED_TARGET_S:
+        met = t <= SPEED_TARGET_S[name]
+        outcomes.append(met)
+        print(f"  target: median time <= {SPEED_TARGET_S[name]:g} s per run (run alone): {verdict(met)}")
+    met = e_r <= 1.1 * e_r0 and e_t <= 1.1 * e_t0
+    outcomes.append(met)
+    print(f"  target: median E_r and E_t within 10 % of the baseline's or better: {verdict(met)}")
+    return outcomes
 
 
 def print_medians_and_targets(name: str, records: list[RunRecord]) -> list[bool]:
@@ -178,6 +210,7 @@ def run_benchmark(args: argparse.Namespace) -> int:
     outcomes = []
     for name, runs in records.items():
         outcomes += print_medians_and_targets(name, runs)
+        outcomes += print_baseline(name, runs)
         print_phases(name, runs, outside.get(name, float("nan")))
     print(f"\ntargets met: {sum(outcomes)} of {len(outcomes)}; load average at end: {os.getloadavg()}")
     return 0 if all(runs and all(r.ok for r in runs) for runs in records.values()) else 1

@@ -29,6 +29,7 @@ from .datasets.base import Sequence, SweepModel
 from .deskew import deskewed_sequence
 from .errors import ConfigError, DegenerateError
 from .features import (
+    DepthMaps,
     contour_window_px,
     distance_field,
     edge_distance_px,
@@ -355,9 +356,11 @@ def level_terms(level: LevelData, proxy: GaussianProxy, config: CalibrationConfi
 
 def photo_consistency_terms(level: LevelData, proxy: GaussianProxy, blocks: dict[str, ParameterBlock],
                             config: CalibrationConfig, contour_window: int, priority: np.ndarray,
-                            rng: np.random.Generator) -> tuple[list[Term], dict[str, ParameterBlock]]:
+                            rng: np.random.Generator, depth_maps: DepthMaps | None = None
+                            ) -> tuple[list[Term], dict[str, ParameterBlock]]:
     """Photo-consistency and the exposure gauge under the current extrinsic and geometry, and the
-    blocks to start from (the observed colours at their least-squares values)."""
+    blocks to start from (the observed colours at their least-squares values). ``depth_maps``
+    keeps the visibility renders from one call to the next."""
     img = config.image
     values = {k: b.value for k, b in blocks.items()}
     current = proxy_from_values(proxy, values)
@@ -367,7 +370,8 @@ def photo_consistency_terms(level: LevelData, proxy: GaussianProxy, blocks: dict
                               {t: level.images[t] for t in frames}, img.gaussians, rng, min_views=img.min_views,
                               depth_margin=VSM_TAU, priority=priority,
                               edge_window_px=contour_window, occluders_world={
-                                  t: transform_points(level.T_world_lidar[t], p) for t, p in level.data.moving.items()})
+                                  t: transform_points(level.T_world_lidar[t], p) for t, p in level.data.moving.items()},
+                              depth_maps=depth_maps)
     if obs.n_gaussians < MIN_OBSERVED_GAUSSIANS:
         raise DegenerateError(f"only {obs.n_gaussians} Gaussians are seen in {img.min_views} frames "
                               "with image texture: too little overlap between the LiDAR map and the images")
@@ -392,6 +396,7 @@ class RunState:
     last_image_terms: list[Term] = field(default_factory=list)
     converged: bool = False
     undone: list[Finding] = field(default_factory=list)
+    depth_maps: DepthMaps = field(default_factory=DepthMaps)
 
     @property
     def T_cam_lidar(self) -> np.ndarray:
@@ -427,7 +432,7 @@ def _stage_terms(stage: Stage, level: LevelData, fixed: dict[str, Term], state: 
     image: list[Term] = []
     if PHOTOMETRIC in stage.terms and not ctx.config.experimental.rendered_photometric:
         image, state.blocks = photo_consistency_terms(level, ctx.proxy, state.blocks, ctx.config, ctx.contour_window,
-                                                      ctx.priority, rng)
+                                                      ctx.priority, rng, state.depth_maps)
     image += [fixed[name] for name in (EDGE_ALIGNMENT, PHOTOMETRIC) if name in stage.terms and name in fixed]
     return depth + image, image
 
@@ -654,6 +659,7 @@ def calibrate(
     start = start_uncertainty or DEFAULT_START_UNCERTAINTY
     ctx = StageContext(config, proxy, priority, window, sequence.T_cam_lidar_gt, T_init, start)
     state = run_schedule(schedule, data, RunState(blocks), ctx, say)
+    log.info("visibility depth maps: %d rendered, %d reused", state.depth_maps.renders, state.depth_maps.reuses)
     timings["optimisation"] = time.perf_counter() - t
     # the optimisation's split: LM in the geometry stages, everything else (image stages, their
     # terms' set-up and renders) in the image stages

@@ -105,11 +105,18 @@ def with_step_rule(options: SolverOptions, config: CalibrationConfig, scale: flo
                    step_translation_m=fraction * s.tol_translation_m, step_relative_cost=STEP_RELATIVE_COST)
 
 
+#: longest extension of an image stage's accepted steps (``SolverOptions.max_step_extension``):
+#: their Huber IRLS steps come out short (on the KITTI sample the cost fell 1.5-2.8 times as
+#: much as the model predicted, and the extrinsic steps shrank by only about 10 % per iteration)
+IMAGE_STEP_EXTENSION = 4.0
+
+
 def image_stage_options(config: CalibrationConfig, scale: float) -> SolverOptions:
     """Options of an appearance + extrinsic stage at ``scale``: the appearance eliminated by a
-    Schur complement, the stage ended by :func:`with_step_rule`."""
+    Schur complement, accepted steps extended, the stage ended by :func:`with_step_rule`."""
     return with_step_rule(SolverOptions(max_iterations=config.schedule.image_iterations, schur_block=EXTRINSIC,
-                                        keep_jacobian=True, min_diagonal=MIN_DIAGONAL), config, scale)
+                                        keep_jacobian=True, min_diagonal=MIN_DIAGONAL,
+                                        max_step_extension=IMAGE_STEP_EXTENSION), config, scale)
 
 
 def _geometry_options(max_iterations: int) -> SolverOptions:

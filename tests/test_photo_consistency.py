@@ -337,3 +337,34 @@ def test_translation_parallel_to_a_plane_is_flagged_on_a_drive_without_rotation(
     flagged = support.directions[:, :2]
     assert np.abs(flagged[2:]).max() < 1e-3  # rho_x and rho_y only: the plane's own directions
     assert len(support.warnings) == 2 and all("poorly constrained direction" in line for line in support.warnings)
+
+
+def test_depth_maps_are_reused_only_while_nothing_that_shapes_them_moved():
+    """The same geometry and a pose moved by a fraction of a pixel: the kept map, and the same
+    observations as with fresh renders; a larger move or new geometry: rendered again."""
+    from dataclasses import replace
+
+    from lsq_calib.features import DepthMaps
+
+    proxy = plane_scene(8.0, T_cam_world(0), spacing=0.3)
+    images = {0: IMAGES[0]}
+    maps = DepthMaps(max_shift_px=0.5)
+    T = T_cam_world(0)
+    first = maps.depth(proxy, CAM, T, 0, SMOOTH)
+    assert maps.renders == 1 and first.max() > 0
+    nudged = se3_exp(np.r_[0.0, 0.0, 0.0, 0.0, 0.1 / CAM.fx, 0.0]) @ T  # 0.1 px
+    assert maps.depth(proxy, CAM, nudged, 0, SMOOTH) is first and maps.reuses == 1
+    kwargs = dict(min_views=1, min_gradient=0.0, render_config=SMOOTH, edge_window_px=0)
+    kept = select_observations(proxy, CAM, {0: nudged}, images, 10_000, np.random.default_rng(0), depth_maps=maps,
+                               **kwargs)
+    fresh = select_observations(proxy, CAM, {0: nudged}, images, 10_000, np.random.default_rng(0), **kwargs)
+    np.testing.assert_array_equal(kept.gaussian, fresh.gaussian)
+    turned = se3_exp(np.r_[0.0, 0.0, 0.0, 0.0, 2.0 / CAM.fx, 0.0]) @ T  # 2 px
+    assert maps.depth(proxy, CAM, turned, 0, SMOOTH) is not first and maps.renders == 2
+    view = replace(proxy, means=proxy.means.reshape(-1).reshape(-1, 3))  # a view of the same geometry
+    assert maps.depth(view, CAM, turned, 0, SMOOTH) is not first and maps.renders == 2
+    moved = replace(proxy, means=proxy.means + 0.0)  # new geometry arrays, even with equal values
+    maps.depth(moved, CAM, turned, 0, SMOOTH)
+    assert maps.renders == 3
+    maps.depth(moved, CAM.scaled(0.5), turned, 0, SMOOTH)  # another pyramid level
+    assert maps.renders == 4

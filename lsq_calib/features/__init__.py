@@ -12,9 +12,10 @@ from .edges import (
     structure_edges,
     without_texture,
 )
-from .observations import Observations, contour_window_px, select_observations
+from .observations import DepthMaps, Observations, contour_window_px, select_observations
 
 __all__ = [
+    "DepthMaps",
     "Observations",
     "canny_edges",
     "contour_window_px",

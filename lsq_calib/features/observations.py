@@ -69,6 +69,60 @@ def occluder_depth(camera: Camera, T_cam_world: np.ndarray, points_world: np.nda
     return cv2.erode(depth, np.ones((side, side), np.uint8))
 
 
+class DepthMaps:
+    """The proxy's rendered depth per frame (H, W; m, 0 where nothing opaque), rendered again
+    only when it could have changed.
+
+    A frame's map is reused while the proxy's geometry is the very same arrays, the camera and
+    the renderer settings are the same, and the camera pose moved by less than ``max_shift_px``:
+    ``f (angle + |camera centre shift| / z)`` with ``z`` the map's median depth. Between image
+    stages without a geometry refit the extrinsic moves by hundredths of a degree, and the
+    visibility test on these maps allows a relative depth margin and a contour window.
+    """
+
+    def __init__(self, max_shift_px: float = 0.5) -> None:
+        self.max_shift_px = max_shift_px
+        self._key: tuple | None = None
+        self._maps: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
+        self.renders = self.reuses = 0
+
+    def depth(self, proxy: GaussianProxy, camera: Camera, T_cam_world: np.ndarray, frame: int,
+              render_config: RenderConfig = RenderConfig()) -> np.ndarray:
+        """Depth map of ``frame`` seen from ``T_cam_world`` (4, 4)."""
+        key = (*(_owner(a) for a in (proxy.means, proxy.log_scales, proxy.rotations, proxy.opacity_logits)),
+               camera, render_config)
+        if self._key is None or len(key) != len(self._key) or any(a is not b for a, b in zip(key[:4], self._key[:4])) \
+                or key[4:] != self._key[4:]:
+            self._key, self._maps = key, {}
+        if frame in self._maps:
+            T_then, depth, z = self._maps[frame]
+            if self._shift_px(camera, T_then, T_cam_world, z) < self.max_shift_px:
+                self.reuses += 1
+                return depth
+        out = render(proxy, camera, T_cam_world, None, None, False, render_config)
+        alpha = out.alpha.reshape(camera.height, camera.width)
+        depth = np.where(alpha > ALPHA_THRESHOLD, out.depth.reshape(alpha.shape) / np.maximum(alpha, 1e-12), 0.0)
+        z = float(np.median(depth[depth > 0])) if np.any(depth > 0) else 1.0
+        self._maps[frame] = (np.array(T_cam_world, dtype=float), depth, z)
+        self.renders += 1
+        return depth
+
+    @staticmethod
+    def _shift_px(camera: Camera, T_a: np.ndarray, T_b: np.ndarray, z: float) -> float:
+        R = T_b[:3, :3] @ T_a[:3, :3].T
+        angle = float(np.arccos(np.clip(0.5 * (np.trace(R) - 1.0), -1.0, 1.0)))
+        centre_shift = float(np.linalg.norm(T_b[:3, :3].T @ T_b[:3, 3] - T_a[:3, :3].T @ T_a[:3, 3]))
+        return max(camera.fx, camera.fy) * (angle + centre_shift / max(z, 1e-6))
+
+
+def _owner(a: np.ndarray) -> np.ndarray:
+    """The array that owns ``a``'s memory (a proxy built from solver values holds fresh views of
+    the same arrays each time)."""
+    while isinstance(a.base, np.ndarray):
+        a = a.base
+    return a
+
+
 @dataclass(frozen=True)
 class Observations:
     """Which Gaussian is seen in which frame: parallel arrays of length K.
@@ -109,6 +163,7 @@ def select_observations(
     priority: np.ndarray | None = None,
     edge_window_px: int = CONTOUR_WINDOW_PX,
     occluders_world: Mapping[int, np.ndarray] | None = None,
+    depth_maps: DepthMaps | None = None,
 ) -> Observations:
     """Gaussians seen unoccluded in at least ``min_views`` frames, drawn with weight ``|grad I|``.
 
@@ -133,6 +188,8 @@ def select_observations(
     occluders_world : frame -> (K, 3) points (m, world frame) of that frame's moving objects,
         which are not in the proxy: a view is dropped where they lie in front of the Gaussian
         (each point covers :data:`OCCLUDER_SPLAT_DEG` of view, about a LiDAR ring step).
+    depth_maps : where the rendered depth maps come from (kept between calls when given, see
+        :class:`DepthMaps`; ``None``: every frame rendered).
     priority : (G,) uniform numbers in (0, 1], one per Gaussian, of the weighted draw (keys
         ``log(priority) / gradient``); pass the same array every round so that the selection
         changes only where visibility or gradients do. Drawn from ``rng`` when ``None``.
@@ -146,11 +203,10 @@ def select_observations(
     visible = np.zeros((len(frames), n), dtype=bool)
     pixels = np.zeros((len(frames), n, 2))
     grad_max = np.zeros(n)
+    maps = depth_maps if depth_maps is not None else DepthMaps(max_shift_px=0.0)
     for k, t in enumerate(frames):
         T = np.asarray(T_cam_world[t], dtype=float)
-        out = render(proxy, camera, T, None, None, False, render_config)
-        alpha = out.alpha.reshape(camera.height, camera.width)
-        depth = np.where(alpha > ALPHA_THRESHOLD, out.depth.reshape(alpha.shape) / np.maximum(alpha, 1e-12), 0.0)
+        depth = maps.depth(proxy, camera, T, t, render_config)
         p = proxy.means @ T[:3, :3].T + T[:3, 3]
         front = p[:, 2] > min_depth
         uv = np.zeros((n, 2))
