@@ -57,6 +57,7 @@ from .residuals import (
     FrameSamples,
     PhotoConsistencyResidual,
     PhotometricResidual,
+    SharedVisibility,
     SparseDepthResidual,
     TangentColumns,
     fitted_colors,
@@ -301,11 +302,12 @@ def depth_terms(level: LevelData, proxy: GaussianProxy, T_cam_lidar: np.ndarray,
                               "check the initial extrinsic")
     w = 1.0 / cfg.sigma_inv_depth
     render_config = RenderConfig()
-    terms = [Term(SparseDepthResidual(proxy, level.camera, level.T_world_lidar, sparse, render_config),
+    visibility = SharedVisibility()  # both terms render the same frames from the same poses
+    terms = [Term(SparseDepthResidual(proxy, level.camera, level.T_world_lidar, sparse, render_config, visibility),
                   weight=w, loss=robust.loss, f_scale=robust.f_scale, name=SPARSE_DEPTH)]
     if with_dense and dense:
         block = DenseDepthResidual(proxy, level.camera, level.T_world_lidar, dense, beta=VSM_BETA, tau=VSM_TAU,
-                                   use_soft_mask=cfg.soft_mask, render_config=render_config)
+                                   use_soft_mask=cfg.soft_mask, render_config=render_config, visibility=visibility)
         # the block's weights are sqrt(M W / sum(M W)); times sqrt(#samples) keeps the term's
         # scale comparable with the sparse term's (a mean over pixels, as in the paper)
         n_dense = sum(len(s.pixels) for s in dense)

@@ -632,9 +632,22 @@ def _check_names(blocks: tuple[str, ...], outputs: tuple[str, ...]) -> None:
         raise ConfigError(f"unknown Jacobian blocks/outputs {bad}; blocks are {ALL_BLOCKS}, outputs {OUTPUTS}")
 
 
+def visible_gaussians(proxy, camera: Camera, T_cam_world: np.ndarray, config: RenderConfig = RenderConfig(),
+                      pixels: np.ndarray | None = None) -> _Visible:
+    """The Gaussians that may touch ``pixels`` (P, 2) (``None``: the whole image), depth-sorted
+    and projected: what :func:`render_pass` starts from. A set computed for a superset of the
+    pixels renders any subset of them to the same values (culling only drops Gaussians whose
+    bounding footprint misses every sample)."""
+    return _project_visible(proxy, camera, np.asarray(T_cam_world, dtype=float), config,
+                            None if pixels is None else np.asarray(pixels, dtype=float).reshape(-1, 2))
+
+
 def render_pass(proxy, camera: Camera, T_cam_world: np.ndarray, pixels: np.ndarray | None = None,
-                frame_index: int | None = None, config: RenderConfig = RenderConfig()) -> RenderPass:
-    """The forward render of :func:`render` (same parameters), kept for :func:`render_jacobians`."""
+                frame_index: int | None = None, config: RenderConfig = RenderConfig(),
+                visible: _Visible | None = None) -> RenderPass:
+    """The forward render of :func:`render` (same parameters), kept for :func:`render_jacobians`;
+    ``visible``: the result of :func:`visible_gaussians` for these pixels or more (computed here
+    when ``None``)."""
     T_cam_world = np.asarray(T_cam_world, dtype=float)
     if T_cam_world.shape != (4, 4) or not np.all(np.isfinite(T_cam_world)):
         raise ConfigError("T_cam_world must be a finite 4x4 transform")
@@ -653,7 +666,8 @@ def render_pass(proxy, camera: Camera, T_cam_world: np.ndarray, pixels: np.ndarr
     gain, bias = (1.0, 0.0) if frame_index is None else (float(proxy.exposure[frame_index, 0]),
                                                           float(proxy.exposure[frame_index, 1]))
 
-    vis = _project_visible(proxy, camera, T_cam_world, config, pixels if n_s else None)
+    vis = visible if visible is not None else _project_visible(proxy, camera, T_cam_world, config,
+                                                                 pixels if n_s else None)
     if n_s == 0 or vis.ids.size == 0:
         return RenderPass(_empty_output(proxy, n_s, n_c, bias, False, (), ()), T_cam_world, frame_index, n_s,
                           gain, bias, None)

@@ -19,6 +19,7 @@ from lsq_calib.residuals import (
     DenseDepthResidual,
     FrameSamples,
     PhotometricResidual,
+    SharedVisibility,
     SparseDepthResidual,
     proxy_from_values,
     proxy_values,
@@ -225,6 +226,39 @@ def test_a_point_rendered_once_gives_the_jacobians_of_a_fresh_render(rng, kind):
     r_moved_ref, _ = fresh.evaluate(moved, False, names)
     np.testing.assert_array_equal(r_moved, r_moved_ref)
     assert not np.array_equal(r_moved, r)
+
+
+def test_terms_sharing_visibility_render_what_they_render_alone(rng, monkeypatch):
+    """A sparse and a dense term pooling their pixels in one SharedVisibility give the residuals
+    and Jacobians they give alone, with one visible set per frame and point instead of two."""
+    import lsq_calib.residuals.base as base
+
+    proxy = random_scene(rng)
+    values = values_of(proxy)
+
+    def samples(seed):
+        g = np.random.default_rng(seed)
+        return [FrameSamples(t, covered_pixels(g, proxy, virtual_pose(T_CAM_LIDAR, se3_inverse(T_WORLD_LIDAR[t])), 25),
+                             g.uniform(0.15, 0.3, 25)) for t in (0, 1)]
+
+    sparse_px, dense_px = samples(1), samples(2)
+    shared = SharedVisibility()
+    pair = [SparseDepthResidual(proxy, CAM, T_WORLD_LIDAR, sparse_px, SMOOTH, shared),
+            DenseDepthResidual(proxy, CAM, T_WORLD_LIDAR, dense_px, beta=5.0, tau=0.05, render_config=SMOOTH,
+                               visibility=shared)]
+    alone = [SparseDepthResidual(proxy, CAM, T_WORLD_LIDAR, sparse_px, SMOOTH),
+             DenseDepthResidual(proxy, CAM, T_WORLD_LIDAR, dense_px, beta=5.0, tau=0.05, render_config=SMOOTH)]
+    calls = []
+    real = base.visible_gaussians
+    monkeypatch.setattr(base, "visible_gaussians", lambda *a, **k: calls.append(1) or real(*a, **k))
+    names = set(pair[0].parameter_names)
+    for a, b in zip(pair, alone):
+        r_a, J_a = a.evaluate(values, True, names)
+        r_b, J_b = b.evaluate(values, True, names)
+        np.testing.assert_array_equal(r_a, r_b)
+        for name in J_b:
+            np.testing.assert_array_equal(dense(J_a[name]), dense(J_b[name]))
+    assert len(calls) == 2  # one per frame, for both terms
 
 
 def test_parameter_names():

@@ -36,7 +36,7 @@ from ..camera import Camera
 from ..errors import ConfigError
 from ..geometry import se3_inverse
 from ..proxy import BLOCKS, GaussianProxy
-from ..render import RenderConfig, RenderPass, render_jacobians, render_pass
+from ..render import RenderConfig, RenderPass, render_jacobians, render_pass, visible_gaussians
 
 if TYPE_CHECKING:
     from ..solver import Jacobian
@@ -303,6 +303,33 @@ def virtual_pose(T_cam_lidar: np.ndarray, T_lidar_world: np.ndarray) -> np.ndarr
     return T_virtual @ T_lidar_world
 
 
+class SharedVisibility:
+    """The Gaussians visible from each frame's virtual camera, found once per point for all the
+    depth terms of a stage that render that frame (their pixel sets pooled): the sparse and the
+    dense term see the same frames from the same poses."""
+
+    def __init__(self) -> None:
+        self._pixels: dict[int, list[np.ndarray]] = {}
+        self._key: tuple | None = None
+        self._visible: dict[int, object] = {}
+
+    def register(self, samples: Sequence[FrameSamples]) -> None:
+        """Add a term's pixel samples (before any rendering)."""
+        for s in samples:
+            self._pixels.setdefault(s.frame, []).append(np.asarray(s.pixels, dtype=float).reshape(-1, 2))
+        self._key, self._visible = None, {}
+
+    def visible(self, key: tuple, proxy: GaussianProxy, camera: Camera, T_cam_world: np.ndarray, frame: int,
+                render_config: RenderConfig):
+        """The visible set of ``frame`` at the point ``key`` (the rendering terms' value key)."""
+        if self._key is None or not _same_key(self._key, key):
+            self._key, self._visible = key, {}
+        if frame not in self._visible:
+            self._visible[frame] = visible_gaussians(proxy, camera, T_cam_world, render_config,
+                                                     np.vstack(self._pixels[frame]))
+        return self._visible[frame]
+
+
 class VirtualInverseDepthResidual(RenderedResidual):
     """Inverse depth rendered from the virtual camera minus a target: the depth blocks' core.
 
@@ -313,14 +340,19 @@ class VirtualInverseDepthResidual(RenderedResidual):
     ``(1 - alpha) / z`` where the proxy cannot become opaque; opacities are optimised with the
     geometry, so it shrinks as they converge.
 
-    Parameters are those of :class:`RenderedResidual`; targets are (P,) inverse depths > 0, 1/m.
+    Parameters are those of :class:`RenderedResidual`; targets are (P,) inverse depths > 0, 1/m;
+    ``visibility``: a :class:`SharedVisibility` this term pools its pixels in (``None``: its own).
     """
 
     parameter_names: tuple[str, ...] = (EXTRINSIC,) + GEOMETRY_BLOCKS
 
     def __init__(self, template: GaussianProxy, camera: Camera, T_world_lidar: np.ndarray,
-                 samples: Sequence[FrameSamples], render_config: RenderConfig = RenderConfig()) -> None:
+                 samples: Sequence[FrameSamples], render_config: RenderConfig = RenderConfig(),
+                 visibility: SharedVisibility | None = None) -> None:
         super().__init__(template, camera, T_world_lidar, samples, render_config, rows_per_sample=1)
+        self._visibility = visibility
+        if visibility is not None:
+            visibility.register(self.samples)
         for s in self.samples:
             if s.target.ndim != 1 or np.any(s.target <= 0):
                 raise ConfigError(f"frame {s.frame}: inverse-depth targets must be (P,) and > 0 (1/m)")
@@ -339,8 +371,12 @@ class VirtualInverseDepthResidual(RenderedResidual):
         if self._passes is not None and _same_key(self._passes[0], key):
             passes = self._passes[1]  # this point was rendered last (a trial step, now accepted)
         else:
-            passes = [render_pass(proxy, self.camera, virtual_pose(T_cam_lidar, self.T_lidar_world[s.frame]), s.pixels,
-                                  None, self.render_config) for s in self.samples]
+            passes = []
+            for s in self.samples:
+                T = virtual_pose(T_cam_lidar, self.T_lidar_world[s.frame])
+                vis = (None if self._visibility is None or not len(s.pixels) else
+                       self._visibility.visible(key, proxy, self.camera, T, s.frame, self.render_config))
+                passes.append(render_pass(proxy, self.camera, T, s.pixels, None, self.render_config, vis))
         self._passes = (key, passes)
         rs, alphas, depths, parts = [], [], [], []
         for s, rendered in zip(self.samples, passes):

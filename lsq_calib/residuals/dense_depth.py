@@ -33,7 +33,15 @@ from ..camera import Camera
 from ..errors import ConfigError
 from ..proxy import GaussianProxy
 from ..render import RenderConfig
-from .base import ALPHA_THRESHOLD, VSM_BETA, VSM_TAU, WEIGHT_EPS, FrameSamples, VirtualInverseDepthResidual
+from .base import (
+    ALPHA_THRESHOLD,
+    VSM_BETA,
+    VSM_TAU,
+    WEIGHT_EPS,
+    FrameSamples,
+    SharedVisibility,
+    VirtualInverseDepthResidual,
+)
 
 
 def _sigmoid(x: np.ndarray) -> np.ndarray:
@@ -53,6 +61,7 @@ class DenseDepthResidual(VirtualInverseDepthResidual):
     use_soft_mask : ``False`` gives ``W_vis = 1`` (the "VSM off" ablation); ``M`` still applies.
     alpha_threshold : ``M = alpha > alpha_threshold``.
     eps : added to the normalising sum.
+    visibility : a :class:`~lsq_calib.residuals.base.SharedVisibility` shared with the sparse term.
 
     ``parameter_names = ("T_cam_lidar", "means", "log_scales", "rotations", "opacities")``.
     """
@@ -60,8 +69,9 @@ class DenseDepthResidual(VirtualInverseDepthResidual):
     def __init__(self, template: GaussianProxy, camera: Camera, T_world_lidar: np.ndarray,
                  samples: Sequence[FrameSamples], beta: float = VSM_BETA, tau: float = VSM_TAU,
                  use_soft_mask: bool = True, render_config: RenderConfig = RenderConfig(),
-                 alpha_threshold: float = ALPHA_THRESHOLD, eps: float = WEIGHT_EPS) -> None:
-        super().__init__(template, camera, T_world_lidar, samples, render_config)
+                 alpha_threshold: float = ALPHA_THRESHOLD, eps: float = WEIGHT_EPS,
+                 visibility: SharedVisibility | None = None) -> None:
+        super().__init__(template, camera, T_world_lidar, samples, render_config, visibility)
         if not (np.isfinite(beta) and beta > 0 and np.isfinite(tau) and tau > -1):
             raise ConfigError(f"soft mask needs beta > 0 (1/m) and tau > -1, got beta={beta}, tau={tau}")
         if not 0 <= alpha_threshold < 1 or eps < 0:
