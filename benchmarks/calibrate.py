@@ -70,8 +70,8 @@ FLAGGED = ("failed", "poorly_constrained")
 #: d351536), the same starts (seed 0, 2 deg / 0.2 m, no axis-aligned) run alone on this 2-core
 #: machine: dataset -> (median time s, median E_r deg, median E_t m, runs)
 BASELINE = {
-    "kitti": (float("nan"), float("nan"), float("nan"), 5),
-    "synthetic": (float("nan"), float("nan"), float("nan"), 3),
+    "kitti": (121.3, 0.122, 0.031, 5),  # start #5 failed (walked off, 1.42 deg), the others 0.120-0.124 deg
+    "synthetic": (109.1, 0.047, 0.014, 3),
 }
 SPEED_TARGET_S = {"kitti": 90.0}
 
