@@ -89,10 +89,9 @@ class DepthMaps:
     def depth(self, proxy: GaussianProxy, camera: Camera, T_cam_world: np.ndarray, frame: int,
               render_config: RenderConfig = RenderConfig()) -> np.ndarray:
         """Depth map of ``frame`` seen from ``T_cam_world`` (4, 4)."""
-        key = (*(_owner(a) for a in (proxy.means, proxy.log_scales, proxy.rotations, proxy.opacity_logits)),
-               camera, render_config)
-        if self._key is None or len(key) != len(self._key) or any(a is not b for a, b in zip(key[:4], self._key[:4])) \
-                or key[4:] != self._key[4:]:
+        geometry = tuple(_owner(a) for a in (proxy.means, proxy.log_scales, proxy.rotations, proxy.opacity_logits))
+        key = (geometry, camera, render_config)
+        if self._key is None or any(a is not b for a, b in zip(geometry, self._key[0])) or key[1:] != self._key[1:]:
             self._key, self._maps = key, {}
         if frame in self._maps:
             T_then, depth, z = self._maps[frame]
