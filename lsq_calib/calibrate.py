@@ -764,7 +764,7 @@ def _uncertainty(state: RunState, config: CalibrationConfig) -> Uncertainty:
                   else "no stage fitted the extrinsic to image terms: the schedule has no full level")
         return Uncertainty(np.full((6, 6), np.nan), "none", None, np.full(6, np.nan), None,
                            [Finding(FindingKind.NO_COVARIANCE, f"no covariance: {reason}", {"reason": reason})])
-    if result.information.H is None or result.information.jacobian is None:
+    if result.information is None or result.information.H is None or result.information.jacobian is None:
         # matrix-free solves keep no information matrix: linearise the image terms once more,
         # geometry fixed, for the covariance of the extrinsic given the geometry
         result = solve(terms, state.blocks, [EXTRINSIC, "colors", "exposure"],

@@ -40,7 +40,7 @@ import scipy.linalg
 import scipy.sparse as sp
 
 from lsq_calib.errors import ConfigError, DegenerateError
-from lsq_calib.solver import SolveResult, factorize_spd
+from lsq_calib.solver import NormalEquations, SolveResult, factorize_spd
 
 logger = logging.getLogger(__name__)
 
@@ -289,6 +289,13 @@ class CovarianceEstimate:
         return np.sqrt(np.diag(self.cov))
 
 
+def normal_equations(result: SolveResult) -> NormalEquations:
+    """``result.information``, or :class:`ConfigError` when the solve left its final point unlinearised."""
+    if result.information is None:
+        raise ConfigError("no normal equations at the final point: solve with SolverOptions(final_linearisation=True)")
+    return result.information
+
+
 def robust_information(result: SolveResult) -> tuple[Matrix, np.ndarray, bool]:
     """Information matrix for M-estimator covariances and the per-residual weights it uses.
 
@@ -303,7 +310,7 @@ def robust_information(result: SolveResult) -> tuple[Matrix, np.ndarray, bool]:
     weights : (m,) the robust factor in B (``psi'`` or, as a fallback, ``rho'``).
     exact : False when a robust loss was used but no Jacobian was kept (B is the IRLS one).
     """
-    info = result.information
+    info = normal_equations(result)
     if info.H is None:
         raise ConfigError("no information matrix: the solve was matrix-free (linear_solver='cgnr')")
     rho1, psi1 = result.robust_weights, result.robust_curvature
@@ -324,7 +331,7 @@ def curvature_jacobian(result: SolveResult) -> sp.csr_array:
     by the curvature one, so that its Gram matrix is the M-estimator information ``B``."""
     rho1, psi1 = result.robust_weights, result.robust_curvature
     ratio = np.divide(psi1, rho1, out=np.zeros_like(psi1), where=rho1 > 0)
-    J = sp.csr_array(result.information.jacobian)
+    J = sp.csr_array(normal_equations(result).jacobian)
     return sp.csr_array((J.data * np.repeat(np.sqrt(ratio), np.diff(J.indptr)), J.indices, J.indptr), shape=J.shape)
 
 
@@ -359,7 +366,7 @@ def block_covariance(
     variance : ``s`` for the plain estimate (see above).
     group_ids : (m,) independent-group labels of the residuals, in ``result.term_slices`` order.
     """
-    info = result.information
+    info = normal_equations(result)
     if block not in info.block_slices:
         raise ConfigError(f"block {block!r} was not optimised; optimised: {list(info.block_slices)}")
     keep = info.block_slices[block]

@@ -27,7 +27,7 @@ import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
 
-from .covariance import POSE_NAMES, POSE_THRESHOLDS, curvature_jacobian, describe_direction
+from .covariance import POSE_NAMES, POSE_THRESHOLDS, curvature_jacobian, describe_direction, normal_equations
 from .errors import ConfigError, DegenerateError
 from .geometry import so3_exp
 from .residuals.base import EXTRINSIC, proxy_from_values
@@ -127,7 +127,7 @@ def extrinsic_information(terms: Sequence[Term], result: SolveResult) -> tuple[n
     """
     H_image = np.zeros((6, 6))
     H_geometric = np.zeros((6, 6))
-    info = result.information
+    info = normal_equations(result)
     J_curvature = curvature_jacobian(result) if info.jacobian is not None else None
     have_photo = False
     for term in terms:

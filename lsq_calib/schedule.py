@@ -125,8 +125,10 @@ def image_stage_options(config: CalibrationConfig, scale: float) -> SolverOption
 
 
 def _geometry_options(max_iterations: int) -> SolverOptions:
+    """Matrix-free LM over the Gaussian geometry. Nothing reads a geometry stage's normal
+    equations, so a stage that ends at its cap skips the Jacobians at its last point."""
     return SolverOptions(max_iterations=max_iterations, linear_solver="cgnr", cg_rtol=1e-4, cg_maxiter=100,
-                         min_diagonal=MIN_DIAGONAL, initial_lambda=GEOMETRY_INITIAL_LAMBDA)
+                         min_diagonal=MIN_DIAGONAL, initial_lambda=GEOMETRY_INITIAL_LAMBDA, final_linearisation=False)
 
 
 def round_stages(config: CalibrationConfig, edge_term: bool, scale: float) -> tuple[Stage, ...]:

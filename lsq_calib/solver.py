@@ -56,6 +56,7 @@ from dataclasses import dataclass, field, replace
 from types import MappingProxyType
 from typing import Literal, Protocol, TypeAlias, TypeGuard, cast, runtime_checkable
 
+import numba as nb
 import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
@@ -312,6 +313,11 @@ class SolverOptions:
         decrease ``dF / F`` are all below them counts; ``step_patience`` such steps in a row stop
         the run (status 5). A rejected step resets the count: its damped, shortened step says
         nothing about the minimum being reached.
+    final_linearisation : linearise the final point (Jacobians, gradient, ``result.information``).
+        ``False``: a run whose last allowed iteration is an accepted step ends on that step's
+        trial evaluation (residuals with the weights of the previous linearisation) and
+        ``result.information`` is ``None``; for stages whose normal equations nobody reads,
+        where the Jacobians there would cost as much as the rest of an iteration.
     """
 
     max_iterations: int = 100
@@ -341,6 +347,7 @@ class SolverOptions:
     step_translation_m: float = 0.0
     step_relative_cost: float = 0.0
     step_patience: int = 2
+    final_linearisation: bool = True
 
     def validate(self) -> None:
         """Raise ConfigError on an inconsistent setting."""
@@ -373,6 +380,8 @@ class SolverOptions:
                 raise ConfigError(f"{name} must be a finite number >= 0, got {v}")
         if not (np.isfinite(self.max_step_extension) and self.max_step_extension >= 1):
             raise ConfigError(f"max_step_extension must be a finite number >= 1, got {self.max_step_extension}")
+        if self.keep_jacobian and not self.final_linearisation:
+            raise ConfigError("keep_jacobian needs final_linearisation: the kept Jacobian is the final point's")
         if self.step_patience < 1:
             raise ConfigError(f"step_patience must be >= 1, got {self.step_patience}")
 
@@ -430,7 +439,8 @@ class SolveResult:
     n_iterations : LM iterations done (trial steps).
     n_evaluations, n_jacobian_evaluations : residual and Jacobian evaluations.
     iterations : per-iteration records.
-    information : normal equations at the final point.
+    information : normal equations at the final point (``None`` when
+        ``SolverOptions.final_linearisation`` was off and the run ended on its last iteration).
     residuals : (m,) final unweighted residuals of all terms, concatenated.
     weights : (m,) ``1/sigma`` used for them.
     robust_weights : (m,) IRLS weights ``rho'(z)``.
@@ -453,7 +463,7 @@ class SolveResult:
     n_evaluations: int
     n_jacobian_evaluations: int
     iterations: tuple[IterationRecord, ...]
-    information: NormalEquations
+    information: NormalEquations | None
     residuals: np.ndarray
     weights: np.ndarray
     robust_weights: np.ndarray
@@ -711,6 +721,15 @@ def _add_block(acc: np.ndarray | sp.csr_array | None, new: np.ndarray | sp.csr_a
     dense_acc = acc.toarray() if _issparse(acc) else acc
     dense_new = new.toarray() if _issparse(new) else new
     return dense_acc + dense_new
+
+
+@nb.njit(cache=True)
+def _column_sq_sums(indices: np.ndarray, data: np.ndarray, n_cols: int) -> np.ndarray:
+    """(n_cols,) ``sum_rows A_ij^2`` from CSR arrays."""
+    out = np.zeros(n_cols)
+    for p in range(indices.size):
+        out[indices[p]] += data[p] * data[p]
+    return out
 
 
 def _scale_rows(J: Jacobian, s: np.ndarray) -> Jacobian:
@@ -1061,7 +1080,7 @@ def _column_sq_norms(J: Jacobian) -> np.ndarray:
     """(n,) squared column norms of a dense or CSR matrix: ``diag(J^T J)``."""
     if sp.issparse(J):
         csr = sp.csr_array(J)
-        return np.bincount(csr.indices, weights=csr.data**2, minlength=csr.shape[1])
+        return _column_sq_sums(csr.indices, csr.data, csr.shape[1])
     return np.einsum("ij,ij->j", J, J)
 
 
@@ -1232,6 +1251,10 @@ def _iterate(problem: _CompiledProblem, opt_blocks: list[ParameterBlock], state:
             small_steps = small_steps + 1 if accepted and small else 0
             logger.debug("LM iteration %d: %s step %.2e deg / %.2e m, relative cost decrease %.2e", it,
                          opt.step_block, deg, metres, actual / lin.cost if lin.cost > 0 else 0.0)
+        if accepted and not opt.final_linearisation and state.it >= opt.max_iterations:
+            state.x, state.lin = x_trial, trial  # the last iteration: nothing reads Jacobians here
+            state.cost_history.append(trial.cost)
+            return 0
         if accepted:
             state.x = x_trial
             state.lin = problem.evaluate(state.x, True, None, f"LM iteration {it} (accepted point)")
@@ -1279,8 +1302,7 @@ def _solve_result(problem: _CompiledProblem, blocks: Mapping[str, ParameterBlock
                   opt: SolverOptions, t0: float) -> SolveResult:
     """Assemble the :class:`SolveResult` of a finished run (normal equations at the final point)."""
     lin, x = state.lin, state.x
-    assert lin.g is not None  # the final point is linearised with Jacobians
-    info = NormalEquations(
+    info = None if lin.g is None else NormalEquations(  # no g: the last point was left unlinearised
         H=None if problem.matrix_free else problem.assemble(lin, range(len(problem.sizes))),
         g=lin.g.copy(),
         block_slices=MappingProxyType(problem.slices()),

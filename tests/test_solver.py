@@ -395,6 +395,23 @@ def test_status_max_iterations() -> None:
     assert res.message == STATUS_MESSAGES[0]
 
 
+def test_final_linearisation_off_skips_the_last_jacobians_only() -> None:
+    """Without the final linearisation, a run that ends at its cap lands on the same point with
+    one Jacobian evaluation fewer and no normal equations; a run that ends earlier is unchanged."""
+    x0 = {"x": np.array([-1.2, 1.0])}
+    full = solve([Term(rosenbrock_block(2))], x0, ["x"], SolverOptions(max_iterations=3))
+    short = solve([Term(rosenbrock_block(2))], x0, ["x"], SolverOptions(max_iterations=3, final_linearisation=False))
+    assert all(r.accepted for r in full.iterations[-1:])
+    np.testing.assert_array_equal(short.values["x"], full.values["x"])
+    assert short.cost == full.cost and short.status == full.status == 0
+    assert short.n_jacobian_evaluations == full.n_jacobian_evaluations - 1
+    assert short.information is None and full.information is not None
+    early = solve([Term(rosenbrock_block(2))], x0, ["x"], SolverOptions(final_linearisation=False))
+    assert early.status > 0 and early.information is not None
+    with pytest.raises(ConfigError, match="final_linearisation"):
+        solve([Term(rosenbrock_block(2))], x0, ["x"], SolverOptions(final_linearisation=False, keep_jacobian=True))
+
+
 def test_status_gtol(rng: np.random.Generator) -> None:
     res = solve([Term(linear_block(rng))], {"x": np.zeros(3)}, ["x"], SolverOptions(ftol=0, xtol=0, gtol=1e-9))
     assert res.status == 1 and res.success
