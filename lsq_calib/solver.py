@@ -314,10 +314,11 @@ class SolverOptions:
         the run (status 5). A rejected step resets the count: its damped, shortened step says
         nothing about the minimum being reached.
     final_linearisation : linearise the final point (Jacobians, gradient, ``result.information``).
-        ``False``: a run whose last allowed iteration is an accepted step ends on that step's
-        trial evaluation (residuals with the weights of the previous linearisation) and
-        ``result.information`` is ``None``; for stages whose normal equations nobody reads,
-        where the Jacobians there would cost as much as the rest of an iteration.
+        ``False``: a run that ends on an accepted step (its last allowed iteration, or a stopping
+        rule met by it) ends on that step's trial evaluation (residuals with the weights of the
+        previous linearisation) and ``result.information`` is ``None``; for stages whose normal
+        equations nobody reads, where the Jacobians there would cost as much as the rest of an
+        iteration.
     """
 
     max_iterations: int = 100
@@ -440,7 +441,7 @@ class SolveResult:
     n_evaluations, n_jacobian_evaluations : residual and Jacobian evaluations.
     iterations : per-iteration records.
     information : normal equations at the final point (``None`` when
-        ``SolverOptions.final_linearisation`` was off and the run ended on its last iteration).
+        ``SolverOptions.final_linearisation`` was off and the run ended on an accepted step).
     residuals : (m,) final unweighted residuals of all terms, concatenated.
     weights : (m,) ``1/sigma`` used for them.
     robust_weights : (m,) IRLS weights ``rho'(z)``.
@@ -1251,24 +1252,32 @@ def _iterate(problem: _CompiledProblem, opt_blocks: list[ParameterBlock], state:
             small_steps = small_steps + 1 if accepted and small else 0
             logger.debug("LM iteration %d: %s step %.2e deg / %.2e m, relative cost decrease %.2e", it,
                          opt.step_block, deg, metres, actual / lin.cost if lin.cost > 0 else 0.0)
-        if accepted and not opt.final_linearisation and state.it >= opt.max_iterations:
-            state.x, state.lin = x_trial, trial  # the last iteration: nothing reads Jacobians here
+        stop = _stop_status(ftol_ok, xtol_ok, small_steps >= opt.step_patience)
+        if accepted and not opt.final_linearisation and (stop is not None or state.it >= opt.max_iterations):
+            state.x, state.lin = x_trial, trial  # the run ends here: nothing reads Jacobians at this point
             state.cost_history.append(trial.cost)
-            return 0
+            return 0 if stop is None else stop
         if accepted:
             state.x = x_trial
             state.lin = problem.evaluate(state.x, True, None, f"LM iteration {it} (accepted point)")
             step_solver = None
             state.cost_history.append(state.lin.cost)
         _damping_after(state, accepted, ratio, opt)
-        if ftol_ok and xtol_ok:
-            return 4
-        if ftol_ok:
-            return 2
-        if xtol_ok:
-            return 3
-        if small_steps >= opt.step_patience:
-            return 5
+        if stop is not None:
+            return stop
+
+
+def _stop_status(ftol_ok: bool, xtol_ok: bool, small_steps_ok: bool) -> int | None:
+    """The status of a stopping rule met after an iteration (:data:`STATUS_MESSAGES`), or ``None``."""
+    if ftol_ok and xtol_ok:
+        return 4
+    if ftol_ok:
+        return 2
+    if xtol_ok:
+        return 3
+    if small_steps_ok:
+        return 5
+    return None
 
 
 def _extended_step(problem: _CompiledProblem, lin: _Linearisation, state: _LMState, dx: np.ndarray,

@@ -395,19 +395,22 @@ def test_status_max_iterations() -> None:
     assert res.message == STATUS_MESSAGES[0]
 
 
-def test_final_linearisation_off_skips_the_last_jacobians_only() -> None:
-    """Without the final linearisation, a run that ends at its cap lands on the same point with
-    one Jacobian evaluation fewer and no normal equations; a run that ends earlier is unchanged."""
+@pytest.mark.parametrize("max_iterations", [3, 100])
+def test_final_linearisation_off_skips_the_last_jacobians_only(max_iterations: int) -> None:
+    """Without the final linearisation, a run that ends on an accepted step (at its cap of 3, or
+    by the ftol/xtol rules within 100; gtol off, as it reads the gradient of a linearised point)
+    lands on the same point with the same status, one Jacobian evaluation fewer and no normal
+    equations."""
     x0 = {"x": np.array([-1.2, 1.0])}
-    full = solve([Term(rosenbrock_block(2))], x0, ["x"], SolverOptions(max_iterations=3))
-    short = solve([Term(rosenbrock_block(2))], x0, ["x"], SolverOptions(max_iterations=3, final_linearisation=False))
-    assert all(r.accepted for r in full.iterations[-1:])
+    full = solve([Term(rosenbrock_block(2))], x0, ["x"], SolverOptions(max_iterations=max_iterations, gtol=0))
+    short = solve([Term(rosenbrock_block(2))], x0, ["x"],
+                  SolverOptions(max_iterations=max_iterations, gtol=0, final_linearisation=False))
+    assert full.iterations[-1].accepted
+    assert (full.status == 0) == (max_iterations == 3) and full.status != 1
     np.testing.assert_array_equal(short.values["x"], full.values["x"])
-    assert short.cost == full.cost and short.status == full.status == 0
+    assert short.cost == full.cost and short.status == full.status
     assert short.n_jacobian_evaluations == full.n_jacobian_evaluations - 1
     assert short.information is None and full.information is not None
-    early = solve([Term(rosenbrock_block(2))], x0, ["x"], SolverOptions(final_linearisation=False))
-    assert early.status > 0 and early.information is not None
     with pytest.raises(ConfigError, match="final_linearisation"):
         solve([Term(rosenbrock_block(2))], x0, ["x"], SolverOptions(final_linearisation=False, keep_jacobian=True))
 
