@@ -765,8 +765,9 @@ def _uncertainty(state: RunState, config: CalibrationConfig) -> Uncertainty:
         return Uncertainty(np.full((6, 6), np.nan), "none", None, np.full(6, np.nan), None,
                            [Finding(FindingKind.NO_COVARIANCE, f"no covariance: {reason}", {"reason": reason})])
     if result.information is None or result.information.H is None or result.information.jacobian is None:
-        # matrix-free solves keep no information matrix: linearise the image terms once more,
-        # geometry fixed, for the covariance of the extrinsic given the geometry
+        # matrix-free solves keep no information matrix (and without final_linearisation none
+        # at all): linearise the image terms once more, geometry fixed, for the covariance of
+        # the extrinsic given the geometry
         result = solve(terms, state.blocks, [EXTRINSIC, "colors", "exposure"],
                        SolverOptions(max_iterations=0, keep_jacobian=True))
     try:

@@ -109,9 +109,9 @@ def with_step_rule(options: SolverOptions, config: CalibrationConfig, scale: flo
 #: 1: none). Their Huber IRLS steps come out short: on the KITTI sample the cost fell 1.5-2.8
 #: times as much as the model predicted, and the extrinsic steps shrank by only about 10 % per
 #: iteration. At 4 a KITTI run took 83 s instead of about 95 s and converged further, but the
-#: covariance honesty test then read sigma_ty at 5.01x the RMS error (limit 5; within 2 sigma on
-#: every axis in every run): the covariance is too wide along y once the stages converge, so the
-#: extension stays off until that is fixed.
+#: covariance honesty test (noise draws over one scene) then read sigma_ty at 5.01x the RMS error
+#: against its limit of 5, so the extension stays off. Over scene draws the extension changes no
+#: covariance figure (docs/results.md): the 5.01 is one sample of that one scene's bias.
 IMAGE_STEP_EXTENSION = 1.0
 
 
@@ -126,7 +126,7 @@ def image_stage_options(config: CalibrationConfig, scale: float) -> SolverOption
 
 def _geometry_options(max_iterations: int) -> SolverOptions:
     """Matrix-free LM over the Gaussian geometry. Nothing reads a geometry stage's normal
-    equations, so a stage that ends at its cap skips the Jacobians at its last point."""
+    equations, so a stage that ends on an accepted step skips the Jacobians at that point."""
     return SolverOptions(max_iterations=max_iterations, linear_solver="cgnr", cg_rtol=1e-4, cg_maxiter=100,
                          min_diagonal=MIN_DIAGONAL, initial_lambda=GEOMETRY_INITIAL_LAMBDA, final_linearisation=False)
 
