@@ -343,7 +343,7 @@ def _stage_colour(name: str) -> tuple[int, int, int]:
     return STAGE_COLOURS.get(name, (100, 100, 100))
 
 
-def _text(img: np.ndarray, text: str, org: tuple[int, int], scale: float = 0.42,
+def put_text(img: np.ndarray, text: str, org: tuple[int, int], scale: float = 0.42,
           colour: tuple[int, int, int] = (40, 40, 40)) -> None:
     import cv2
 
@@ -357,11 +357,11 @@ def _bar_panel(img: np.ndarray, box: tuple[int, int, int, int], values: np.ndarr
 
     x0, y0, x1, y1 = box
     cv2.rectangle(img, (x0, y0), (x1, y1), (120, 120, 120), 1)
-    _text(img, title, (x0, y0 - 6))
+    put_text(img, title, (x0, y0 - 6))
     finite = np.where(np.isfinite(values), values, 0.0)
     top = float(finite.max()) if len(finite) and finite.max() > 0 else 1.0
-    _text(img, f"{top:.3g} {unit}", (x0 - 62, y0 + 10), 0.36)
-    _text(img, f"0 {unit}", (x0 - 40, y1), 0.36)
+    put_text(img, f"{top:.3g} {unit}", (x0 - 62, y0 + 10), 0.36)
+    put_text(img, f"0 {unit}", (x0 - 40, y1), 0.36)
     n = max(len(values), 1)
     slot = (x1 - x0) / n
     for i, (v, name) in enumerate(zip(finite, names)):
@@ -370,9 +370,9 @@ def _bar_panel(img: np.ndarray, box: tuple[int, int, int, int], values: np.ndarr
         bx1 = int(x0 + (i + 1) * slot - 0.2 * slot)
         cv2.rectangle(img, (bx0, y1 - h), (max(bx1, bx0 + 1), y1), _stage_colour(name), -1)
         if v > 0 and slot > 28:
-            _text(img, f"{v:.2g}", (bx0, y1 - h - 3), 0.32)
+            put_text(img, f"{v:.2g}", (bx0, y1 - h - 3), 0.32)
         if slot > 70:
-            _text(img, name.replace("appearance+extrinsic", "app+extr").replace("geometry", "geom"),
+            put_text(img, name.replace("appearance+extrinsic", "app+extr").replace("geometry", "geom"),
                   (bx0, y1 + 12), 0.32, (90, 90, 90))
 
 
@@ -394,7 +394,7 @@ def convergence_plot(stages: list, width: int = 1000, height: int = 720) -> np.n
     img = np.full((height, width, 3), 255, np.uint8)
     left, right = 80, width - 20
     top, bottom = 40, int(height * 0.58)
-    _text(img, "cost per LM iteration (log scale); each stage starts at its own initial cost", (left, 22), 0.5)
+    put_text(img, "cost per LM iteration (log scale); each stage starts at its own initial cost", (left, 22), 0.5)
     cv2.rectangle(img, (left, top), (right, bottom), (120, 120, 120), 1)
     histories = [np.asarray(s.cost_history, dtype=float) for s in stages]
     costs = np.concatenate([h[np.isfinite(h) & (h > 0)] for h in histories]) if histories else np.zeros(0)
@@ -406,7 +406,7 @@ def convergence_plot(stages: list, width: int = 1000, height: int = 720) -> np.n
         for e in range(int(lo), int(hi) + 1):
             y = int(bottom - (e - lo) / (hi - lo) * (bottom - top))
             cv2.line(img, (left, y), (right, y), (225, 225, 225), 1)
-            _text(img, f"1e{e}", (left - 42, y + 4), 0.4)
+            put_text(img, f"1e{e}", (left - 42, y + 4), 0.4)
 
         def xy(i: int, c: float) -> tuple[int, int]:
             x = left + 10 + i * (right - left - 20) / max(n_points - 1, 1)
@@ -419,7 +419,7 @@ def convergence_plot(stages: list, width: int = 1000, height: int = 720) -> np.n
                 x = xy(i0, costs.min())[0] - 5
                 cv2.line(img, (x, top), (x, bottom), (170, 170, 170), 1)
             if s.level != previous_level:
-                _text(img, f"scale {s.level:g}", (xy(i0, costs.min())[0], top + 14), 0.4, (90, 90, 90))
+                put_text(img, f"scale {s.level:g}", (xy(i0, costs.min())[0], top + 14), 0.4, (90, 90, 90))
             previous_level = s.level
             pts = [xy(i0 + k, c) for k, c in enumerate(h) if np.isfinite(c) and c > 0]
             if len(pts) > 1:
@@ -427,13 +427,13 @@ def convergence_plot(stages: list, width: int = 1000, height: int = 720) -> np.n
             for p in pts:
                 cv2.circle(img, p, 3, _stage_colour(s.stage), -1, cv2.LINE_AA)
             i0 += max(len(h), 1)
-    _text(img, "LM iterations, all stages in schedule order", (left + (right - left) // 2 - 150, bottom + 18), 0.42)
+    put_text(img, "LM iterations, all stages in schedule order", (left + (right - left) // 2 - 150, bottom + 18), 0.42)
     # legend
     kinds = list(dict.fromkeys(s.stage for s in stages))
     for k, name in enumerate(kinds):
         y = top + 18 + 18 * k
         cv2.rectangle(img, (right - 190, y - 9), (right - 178, y + 1), _stage_colour(name), -1)
-        _text(img, name, (right - 172, y), 0.42)
+        put_text(img, name, (right - 172, y), 0.42)
     # extrinsic change per stage
     names = [s.stage for s in stages]
     panel_top = bottom + 60
@@ -442,5 +442,5 @@ def convergence_plot(stages: list, width: int = 1000, height: int = 720) -> np.n
     trans = np.array([s.delta_translation_m for s in stages], dtype=float)
     _bar_panel(img, (left, panel_top, mid - 40, height - 40), rot, names, "extrinsic rotation change per stage", "deg")
     _bar_panel(img, (mid + 60, panel_top, right, height - 40), trans, names, "extrinsic translation change per stage", "m")
-    _text(img, "stages in schedule order", (left, height - 6), 0.38, (90, 90, 90))
+    put_text(img, "stages in schedule order", (left, height - 6), 0.38, (90, 90, 90))
     return img

@@ -76,8 +76,8 @@ def test_files_row_counts_and_progress(evaluated) -> None:
         ("accuracy", "synthetic:default", "2 deg / 0.2 m", "full"),
         ("accuracy", "synthetic:default", "axis-aligned", "full"),
         ("accuracy", "Average", "all", "full"),
-        ("components", "all", "all", "full"),
-        ("components", "all", "all", "no-dense-depth"),
+        ("components", "synthetic:default", "all", "full"),
+        ("components", "synthetic:default", "all", "no-dense-depth"),
     ]
     effective = json.loads((out / "eval_config.json").read_text())
     assert effective["calibration"]["schedule"]["max_frames"] == 3 and effective["ablations"] == list(ABLATIONS)
@@ -131,7 +131,7 @@ def _expected(rows: list[dict[str, str]]) -> dict[str, float]:
 
 
 def test_tables_are_the_statistics_of_the_per_run_csv(evaluated) -> None:
-    config, _, _ = evaluated
+    config, records, _ = evaluated
     runs = read_csv(config.out / "results.csv")
     markdown = (config.out / "summary.md").read_text()
     for row in read_csv(config.out / "summary.csv"):
@@ -147,8 +147,11 @@ def test_tables_are_the_statistics_of_the_per_run_csv(evaluated) -> None:
     assert "E_r <= 0.5 deg and E_t <= 0.1 m" in markdown
     components = [r for r in read_csv(config.out / "summary.csv") if r["table"] == "components"]
     assert [(r["dense_depth"], r["gradient_decoupling"]) for r in components] == [("1", "1"), ("0", "1")]
-    assert "| no-dense-depth | x |  | n/a | x | consistency |" in markdown
-    assert "| Ablation | GD | DDA | VSM | Edges | Photometric | Runs |" in markdown
+    assert "| synthetic:default | no-dense-depth | x |  | n/a | x | consistency |" in markdown
+    assert "| Dataset | Ablation | GD | DDA | VSM | Edges | Photometric | Runs |" in markdown
+    verdicts = {r.verdict for r in records}
+    assert verdicts <= {"calibrated", "poorly_constrained", "failed"} and verdicts
+    assert "Noise sweep" not in markdown and not (config.out / "noise_sweep.png").exists()  # one perturbation size
 
 
 def test_within_two_sigma_uses_the_covariance_tangent_convention() -> None:
@@ -236,6 +239,7 @@ def test_main_with_config_file_prints_table_and_refuses_existing_folder(tmp_path
     (["--ablation", "magic"], 3),
     (["--ablation", "no-reprojection"], 3),
     (["--success", "0,0.1"], 3),
+    (["--noise-sweep", "--perturb", "2,0.2"], 3),
     (["--config", "/no/such/config.yaml"], 2),
 ])
 def test_bad_input_gives_exit_code_and_one_line(argv: list[str], code: int, tmp_path: Path, capsys) -> None:
@@ -251,11 +255,50 @@ def test_usage_errors_are_bad_options_and_help_explains_units(capsys) -> None:
     assert "lsq-calib eval: error:" in capsys.readouterr().err
     assert E.main(["--help"]) == 0
     text = capsys.readouterr().out
-    for word in ("--dataset", "--starts", "--perturb", "--axis-aligned", "--ablation", "--config", "--success",
+    for word in ("--dataset", "--starts", "--perturb", "--noise-sweep", "--axis-aligned", "--ablation", "--config", "--success",
                  "degrees", "metres", "exit codes", *E.ABLATIONS):
         assert word in text, word
     help_run = subprocess.run([sys.executable, "-m", "lsq_calib.eval", "--help"], capture_output=True, text=True)
     assert help_run.returncode == 0 and "usage: lsq-calib eval" in help_run.stdout
+
+
+def _record(template: E.RunRecord, deg: float, E_r: float, E_t: float, verdict: str, ok: bool = True) -> E.RunRecord:
+    return replace(template, start=f"{deg:g} deg #", start_group=E.start_group(deg, deg / 10), perturbation_deg=deg,
+                   perturbation_m=deg / 10, E_r_deg=E_r if ok else np.nan, E_t_m=E_t if ok else np.nan,
+                   verdict=verdict if ok else "", status="ok" if ok else "failed")
+
+
+def test_noise_sweep_levels_hold_only_without_unflagged_wrong_answers(evaluated, tmp_path: Path) -> None:
+    _, records, _ = evaluated
+    template = records[0]
+    config = E.EvalConfig(perturbations=((1, 0.1), (2, 0.2), (3, 0.3)), n_starts=2, axis_aligned=False,
+                          out=tmp_path)
+    runs = [_record(template, 1, 0.05, 0.01, "calibrated"), _record(template, 1, 0.07, 0.02, "calibrated"),
+            _record(template, 2, 0.06, 0.01, "calibrated"), _record(template, 2, 3.0, 0.5, "failed"),
+            _record(template, 3, 0.06, 0.01, "calibrated"), _record(template, 3, 1.2, 0.05, "poorly_constrained"),
+            replace(_record(template, 2, 0.1, 0.01, "calibrated"), ablation="no-edges")]  # not the first ablation
+    levels = E.sweep_levels(runs, config)
+    assert [(lv.label, len(lv.runs), lv.n_within, lv.n_failed, lv.n_wrong_unflagged, lv.holds) for lv in levels] == [
+        ("1 deg / 0.1 m", 2, 2, 0, 0, True), ("2 deg / 0.2 m", 2, 1, 1, 0, True),
+        ("3 deg / 0.3 m", 2, 1, 0, 1, False)]
+    assert np.allclose(levels[1].E_r_deg, [0.06, 3.0]) and levels[2].n_calibrated_wrong == 0
+    assert E.largest_holding_level(levels, template.dataset).label == "2 deg / 0.2 m"
+    # a run that raised counts as flagged, and a calibrated wrong answer breaks its level
+    raised = E.sweep_levels([_record(template, 1, 0, 0, "", ok=False), _record(template, 2, 0.9, 0.01, "calibrated")],
+                            config)
+    assert [(lv.holds, lv.n_calibrated_wrong) for lv in raised] == [(True, 0), (False, 1)]
+    lines = E.sweep_markdown(levels)
+    assert "| synthetic:default | 3 deg / 0.3 m | 2 | 0.630 | 0.060 - 1.200 |" in "\n".join(lines)
+    assert f"- {template.dataset}: every level up to 2 deg / 0.2 m holds" in lines
+    image = E.sweep_plot(levels)
+    assert image.shape == (470, 1100, 3) and image.dtype == np.uint8 and (image < 255).any()
+    assert E.sweep_levels(runs, replace(config, perturbations=((1, 0.1),))) == []  # one size: no sweep
+    E.write_tables(runs, config, tmp_path)
+    assert (tmp_path / "noise_sweep.png").stat().st_size > 1000
+    assert "## Noise sweep" in (tmp_path / "summary.md").read_text()
+    args = E.build_parser().parse_args(["--noise-sweep"])
+    assert np.allclose(E.config_from_args(args).perturbations, [(k, 0.1 * k) for k in range(1, 10)])
+    assert E.config_from_args(args).perturbations[2] == (3.0, 0.3)  # the labels read 0.3 m, not 0.30000000000000004
 
 
 def test_config_validation_and_dataset_specs() -> None:

@@ -9,9 +9,10 @@ from pathlib import Path
 
 from ..ablations import ABLATIONS, ablation_help
 from ..app import ArgumentParser, command_logging
-from ..errors import InputError, LsqCalibError
+from ..errors import ConfigError, InputError, LsqCalibError
 from .runner import run_eval
 from .specs import EvalConfig, parse_pair
+from .sweep import PAPER_SWEEP_LEVELS
 
 EXIT_CODES_HELP = (
     "exit codes: 0 ok (failed runs are recorded in the tables), 1 no run succeeded or another "
@@ -55,6 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="initial error of the random starts: exactly DEG degrees of rotation about a random "
                         "axis and M metres of translation in a random direction from the ground truth; "
                         "repeatable; default: 2,0.2")
+    p.add_argument("--noise-sweep", action="store_true",
+                   help="the paper's noise sweep: random starts at each of k deg / 0.1 k m, k = 1..9 (instead of "
+                        "--perturb); writes the sweep table in summary.md and noise_sweep.png")
     p.add_argument("--axis-aligned", action=argparse.BooleanOptionalAction, default=EvalConfig.axis_aligned,
                    help="also start from the axis-aligned extrinsic (camera axes on the LiDAR's, zero translation)")
     p.add_argument("--seed", type=int, default=EvalConfig.seed,
@@ -87,13 +91,17 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
     if "all" in ablations:
         ablations = list(ABLATIONS)
     success = parse_pair(args.success, "--success")
+    if args.noise_sweep and args.perturb:
+        raise ConfigError("--noise-sweep sets the perturbations itself: leave out --perturb")
+    perturbations = (PAPER_SWEEP_LEVELS if args.noise_sweep
+                     else tuple(parse_pair(p, "--perturb") for p in (args.perturb or ["2,0.2"])))
     config = EvalConfig(
         datasets=tuple(args.dataset or ["synthetic:default"]),
         root=args.root,
         camera=args.camera,
         frames=args.frames,
         n_starts=args.starts,
-        perturbations=tuple(parse_pair(p, "--perturb") for p in (args.perturb or ["2,0.2"])),
+        perturbations=perturbations,
         axis_aligned=args.axis_aligned,
         seed=args.seed,
         ablations=tuple(ablations),

@@ -1,4 +1,5 @@
-"""The tables of an evaluation: ``results.csv`` (one row per run), ``summary.csv`` and ``summary.md``."""
+"""The tables of an evaluation: ``results.csv`` (one row per run), ``summary.csv``, ``summary.md``
+and, for a noise sweep, ``noise_sweep.png``."""
 from __future__ import annotations
 
 import csv
@@ -11,8 +12,10 @@ from typing import Any
 import numpy as np
 
 from ..config import CalibrationConfig
+from ..viz import save_png
 from .records import RunRecord
 from .specs import EvalConfig, start_group
+from .sweep import sweep_levels, sweep_markdown, sweep_plot
 
 
 @dataclass(frozen=True)
@@ -101,8 +104,9 @@ def _ordered(values: Iterable[str]) -> list[str]:
 
 def summary_rows(records: list[RunRecord], config: EvalConfig) -> list[SummaryRow]:
     """The accuracy table (first ablation run: per dataset and start set, then "Average" over all
-    its runs) and, with several ablations, the component table (per ablation, over all datasets
-    and starts)."""
+    its runs) and, with several ablations, the component table (per dataset and ablation over
+    all its starts, as the paper's table on one benchmark; then "Average" over the datasets when
+    there are several)."""
     rows: list[SummaryRow] = []
     ablations = [a for a in config.ablations if any(r.ablation == a for r in records)]
     if not ablations:
@@ -117,9 +121,12 @@ def summary_rows(records: list[RunRecord], config: EvalConfig) -> list[SummaryRo
                                   main, main_cfg))
     rows.append(summarise(main_records, "accuracy", "Average", "all", main, main_cfg))
     if len(ablations) > 1:
-        for ablation in ablations:
-            rows.append(summarise([r for r in records if r.ablation == ablation], "components", "all", "all",
-                                  ablation, config.ablation_config(ablation)))
+        datasets = _ordered(r.dataset for r in records)
+        for dataset in datasets + (["Average"] if len(datasets) > 1 else []):
+            for ablation in ablations:
+                of = [r for r in records if r.ablation == ablation and dataset in ("Average", r.dataset)]
+                if of:
+                    rows.append(summarise(of, "components", dataset, "all", ablation, config.ablation_config(ablation)))
     return rows
 
 
@@ -149,6 +156,16 @@ def _stat_cells(row: SummaryRow) -> list[str]:
             str(row.n_failed)]
 
 
+def _verdicts(records: list[RunRecord], row: SummaryRow) -> str:
+    """``"3 calibrated, 1 failed"``: the verdicts of a component row's runs (``raised``: no result)."""
+    of = [r for r in records if r.ablation == row.ablation and row.dataset in ("Average", r.dataset)]
+    counts: dict[str, int] = {}
+    for r in of:
+        name = (r.verdict or "no verdict") if r.ok else "raised"
+        counts[name] = counts.get(name, 0) + 1
+    return ", ".join(f"{n} {name}" for name, n in counts.items())
+
+
 def _md_table(header: Iterable[str], body: list[list[str]]) -> list[str]:
     header = list(header)
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
@@ -166,16 +183,19 @@ def markdown_summary(rows: list[SummaryRow], records: list[RunRecord], config: E
                 for r in accuracy]
         lines += _md_table(("Dataset", "Start", "Runs", *_STAT_HEADER), body) + [""]
     if components:
-        lines += ["## Components (all datasets and starts)", ""]
+        lines += ["## Components (per dataset, all its starts)", ""]
         body = []
         for r in components:
             vsm = ("x" if r.soft_mask else "") if r.dense_depth else "n/a"  # the soft mask needs dense depth
-            body.append([r.ablation, "x" if r.gradient_decoupling else "", "x" if r.dense_depth else "", vsm,
+            body.append([("**Average**" if r.dataset == "Average" else r.dataset), r.ablation,
+                         "x" if r.gradient_decoupling else "", "x" if r.dense_depth else "", vsm,
                          "x" if r.edges else "", "rendered" if r.rendered_photometric else "consistency",
-                         str(r.n_runs), *_stat_cells(r)])
-        lines += _md_table(("Ablation", "GD", "DDA", "VSM", "Edges", "Photometric", "Runs", *_STAT_HEADER), body)
+                         str(r.n_runs), *_stat_cells(r), _verdicts(records, r)])
+        lines += _md_table(("Dataset", "Ablation", "GD", "DDA", "VSM", "Edges", "Photometric", "Runs", *_STAT_HEADER,
+                            "verdicts"), body)
         lines += ["", "GD: gradient decoupling; DDA: dense depth anchoring; VSM: volumetric soft mask; Edges: the "
                   "edge alignment term; Photometric: photo-consistency or the rendered photometric term.", ""]
+    lines += sweep_markdown(sweep_levels(records, config))
     pose_sources = _ordered(f"{r.dataset}: {r.pose_source}" for r in records)
     peak = max((r.peak_rss_mib for r in records), default=math.nan)
     lines += [
@@ -214,10 +234,14 @@ def write_results_csv(records: list[RunRecord], path: Path) -> None:
 
 
 def write_tables(records: list[RunRecord], config: EvalConfig, out_dir: Path) -> list[SummaryRow]:
-    """Write ``results.csv``, ``summary.csv`` and ``summary.md`` into ``out_dir``."""
+    """Write ``results.csv``, ``summary.csv`` and ``summary.md`` into ``out_dir``, and
+    ``noise_sweep.png`` when the evaluation has two or more perturbation sizes."""
     write_results_csv(records, out_dir / "results.csv")
     rows = summary_rows(records, config)
     if rows:
         _write_csv(out_dir / "summary.csv", [r.as_row() for r in rows])
     (out_dir / "summary.md").write_text(markdown_summary(rows, records, config))
+    levels = sweep_levels(records, config)
+    if levels:
+        save_png(out_dir / "noise_sweep.png", sweep_plot(levels))
     return rows
