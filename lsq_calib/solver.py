@@ -733,12 +733,24 @@ def _column_sq_sums(indices: np.ndarray, data: np.ndarray, n_cols: int) -> np.nd
     return out
 
 
+@nb.njit(cache=True)
+def _scaled_row_data(indptr: np.ndarray, data: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """CSR ``data`` with row ``i``'s entries times ``s[i]`` (a new array)."""
+    out = np.empty_like(data)
+    for i in range(indptr.size - 1):
+        for p in range(indptr[i], indptr[i + 1]):
+            out[p] = data[p] * s[i]
+    return out
+
+
 def _scale_rows(J: Jacobian, s: np.ndarray) -> Jacobian:
-    """``diag(s) @ J`` without modifying ``J``; CSR stays CSR."""
+    """``diag(s) @ J`` without modifying ``J``; CSR stays CSR (sharing ``J``'s index arrays)."""
     if sp.issparse(J):
         csr = sp.csr_array(J)
-        data = csr.data * np.repeat(s, np.diff(csr.indptr))
-        return sp.csr_array((data, csr.indices, csr.indptr), shape=csr.shape)
+        data = _scaled_row_data(csr.indptr, csr.data.astype(float, copy=False), np.asarray(s, dtype=float))
+        out = sp.csr_array(csr.shape)  # filled in place: the constructor would check and may copy the indices
+        out.data, out.indices, out.indptr = data, csr.indices, csr.indptr
+        return out
     return J * s[:, None]
 
 
@@ -1063,7 +1075,8 @@ class _StepSolver:
         A = scipy.sparse.linalg.LinearOperator(
             (n, n), matvec=lambda v: self.problem.hess_vec(self.lin, v) + damp * v, dtype=float
         )
-        M = scipy.sparse.linalg.LinearOperator((n, n), matvec=lambda v: v / (self.H_diag + damp), dtype=float)
+        inverse_diagonal = 1.0 / (self.H_diag + damp)
+        M = scipy.sparse.linalg.LinearOperator((n, n), matvec=lambda v: v * inverse_diagonal, dtype=float)
         count = [0]
 
         def counted(_: np.ndarray) -> None:

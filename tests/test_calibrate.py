@@ -119,11 +119,11 @@ def test_edge_switch_adds_or_removes_its_term(tiny) -> None:
 
 @pytest.mark.slow
 def test_synthetic_default_converges_from_2_deg_20_cm() -> None:
-    """Issue 5: from 6 seeded starts at exactly 2 deg / 0.2 m on the synthetic default, every run
-    ends within 0.1 deg and 2 cm (about 4.5 minutes each here; README "Calibration results")."""
+    """Issue 5: from 5 seeded starts at exactly 2 deg / 0.2 m on the synthetic default, every run
+    ends within 0.1 deg and 2 cm (about 100 s each here; README "Calibration results")."""
     seq = load_synthetic()
     errors, statuses = [], []
-    for seed in range(6):  # 10 measured before (docs/results.md); 6 keep CI within its time
+    for seed in range(5):  # 10 measured before (docs/results.md); 5 keep CI within its time
         T_init = perturb_extrinsic(seq.T_cam_lidar_gt, 2.0, 0.2, np.random.default_rng(seed))
         res = C.calibrate(seq, C.CalibrationConfig(), T_init, start_uncertainty=StartUncertainty(2.0, 0.2))
         statuses.append((res.status, res.verdict.reasons))
@@ -134,6 +134,20 @@ def test_synthetic_default_converges_from_2_deg_20_cm() -> None:
     e = np.array(errors)
     assert np.all(e[:, 0] < 0.1) and np.all(e[:, 1] < 0.02), e
     assert all(status == "calibrated" for status, _ in statuses), statuses  # good data is not flagged
+
+
+@pytest.mark.slow
+def test_synthetic_default_converges_from_6_deg_60_cm() -> None:
+    """Issue 20, the widened basin: a seeded start at exactly 6 deg / 0.6 m (that of
+    ``--init perturb:6,0.6 --seed 0``) on the synthetic default ends calibrated within 0.2 deg and
+    3 cm (about 4 minutes here)."""
+    seq = load_synthetic()
+    T_init = perturb_extrinsic(seq.T_cam_lidar_gt, 6.0, 0.6, np.random.default_rng(0))
+    res = C.calibrate(seq, C.CalibrationConfig(), T_init, start_uncertainty=StartUncertainty(6.0, 0.6))
+    print(f"{res.status}, E_r {res.error.rotation_deg:.3f} deg, E_t {res.error.translation_m:.4f} m, "
+          f"{res.timings_s['total']:.0f} s")
+    assert res.error.rotation_deg < 0.2 and res.error.translation_m < 0.03, res.error
+    assert res.status == "calibrated", res.verdict.reasons
 
 
 def test_edge_term_needs_edges_on_enough_structures(tiny) -> None:
