@@ -301,6 +301,37 @@ def test_noise_sweep_levels_hold_only_without_unflagged_wrong_answers(evaluated,
     assert E.config_from_args(args).perturbations[2] == (3.0, 0.3)  # the labels read 0.3 m, not 0.30000000000000004
 
 
+def test_merged_parts_give_the_tables_of_the_whole(evaluated, tmp_path: Path, capsys) -> None:
+    config, records, _ = evaluated
+    read = E.read_results_csv(config.out / "results.csv")
+
+    def cells(r: E.RunRecord) -> dict[str, str]:  # NaN-aware; the matrices are written with 9 digits
+        return {k: repr(v) for k, v in r.as_row().items()}
+
+    assert [cells(r) for r in read] == [cells(r) for r in records]
+    assert all(np.allclose(a.T_cam_lidar, b.T_cam_lidar, rtol=1e-8, atol=1e-9) for a, b in zip(read, records))
+    lines = (config.out / "results.csv").read_text().splitlines()
+    for name, rows in (("a", lines[1:4]), ("b", lines[4:])):  # one ablation per part
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "results.csv").write_text("\n".join([lines[0], *rows]) + "\n")
+    out = tmp_path / "merged"
+    argv = ["--merge", str(tmp_path / "a"), "--merge", str(tmp_path / "b"), "--out", str(out)]
+    assert E.main([*argv, "--config", str(TINY)]) == 0
+    assert (out / "summary.csv").read_text() == (config.out / "summary.csv").read_text()
+    assert (out / "summary.md").read_text() == (config.out / "summary.md").read_text()
+    assert "results: " in capsys.readouterr().out
+    assert E.main([*argv, "--config", str(TINY)]) == 2  # the folder is not empty now
+    twice = ["--merge", str(tmp_path / "a"), "--merge", str(tmp_path / "a"), "--out", str(tmp_path / "x")]
+    assert E.main(twice) == 3 and "merge each run once" in capsys.readouterr().err
+    assert E.main(["--merge", str(tmp_path / "nothing"), "--out", str(tmp_path / "y")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "results.csv" in err[0]
+    (tmp_path / "c").mkdir()
+    (tmp_path / "c" / "results.csv").write_text("a,b\n1,2\n")
+    assert E.main(["--merge", str(tmp_path / "c"), "--out", str(tmp_path / "z")]) == 2
+    assert "not a results table" in capsys.readouterr().err
+
+
 def test_config_validation_and_dataset_specs() -> None:
     with pytest.raises(ConfigError):
         E.EvalConfig(ablations=("full", "full"))

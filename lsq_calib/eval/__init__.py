@@ -27,7 +27,8 @@ Command line: ``python -m lsq_calib.eval --help`` (or ``python -m lsq_calib eval
 
 Modules: :mod:`.specs` (dataset specs, :class:`EvalConfig`, the starts), :mod:`.records` (one
 run's :class:`RunRecord`), :mod:`.runner` (:func:`run_once`, :func:`run_eval`), :mod:`.tables`
-(summaries, markdown and CSV), :mod:`.sweep` (the noise sweep), :mod:`.cli` (parser and :func:`main`). The ablations are those of
+(summaries, markdown and CSV), :mod:`.sweep` (the noise sweep), :mod:`.merge` (the tables of several result folders,
+``--merge``), :mod:`.cli` (parser and :func:`main`). The ablations are those of
 :mod:`lsq_calib.ablations`, the config file is read by :mod:`lsq_calib.config_file`.
 """
 from __future__ import annotations
@@ -35,7 +36,8 @@ from __future__ import annotations
 from ..ablations import ABLATIONS
 from ..app import DATASET_KINDS, ODOMETRY_POSE_SOURCE
 from .cli import EXIT_CODES_HELP, build_parser, config_from_args, main
-from .records import AXES, RunRecord, peak_rss_mib, within_two_sigma
+from .merge import merge_results, merged_config
+from .records import AXES, RunRecord, peak_rss_mib, read_results_csv, record_from_row, within_two_sigma
 from .runner import odometry_cache_path, open_spec, progress_line, run_eval, run_once, with_eval_poses
 from .specs import DatasetSpec, EvalConfig, Start, initial_extrinsics, parse_dataset_spec, parse_pair, start_group
 from .sweep import PAPER_SWEEP_LEVELS, SweepLevel, largest_holding_level, sweep_levels, sweep_markdown, sweep_plot
@@ -59,5 +61,6 @@ __all__ = [
     "initial_extrinsics", "main", "markdown_summary", "mean_std", "odometry_cache_path", "open_spec",
     "parse_dataset_spec", "parse_pair", "peak_rss_mib", "progress_line", "run_eval", "run_once", "start_group",
     "summarise", "summary_rows", "switches", "with_eval_poses", "within_two_sigma", "write_results_csv",
+    "merge_results", "merged_config", "read_results_csv", "record_from_row",
     "write_tables",
 ]

@@ -3,16 +3,18 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import replace
+from dataclasses import asdict, replace
 from datetime import datetime
 from pathlib import Path
 
 from ..ablations import ABLATIONS, ablation_help
-from ..app import ArgumentParser, command_logging
+from ..app import ArgumentParser, command_logging, prepare_out_dir, write_json
 from ..errors import ConfigError, InputError, LsqCalibError
+from .merge import merge_results, merged_config
 from .runner import run_eval
 from .specs import EvalConfig, parse_pair
 from .sweep import PAPER_SWEEP_LEVELS
+from .tables import write_tables
 
 EXIT_CODES_HELP = (
     "exit codes: 0 ok (failed runs are recorded in the tables), 1 no run succeeded or another "
@@ -75,6 +77,9 @@ def build_parser() -> argparse.ArgumentParser:
                    metavar="DEG,M",
                    help="a run succeeds when E_r <= DEG degrees and E_t <= M metres (reported beside the solver's "
                         "converged flag)")
+    p.add_argument("--merge", action="append", type=Path, metavar="DIR",
+                   help="run nothing: write the tables of the runs in these result folders together (repeatable; "
+                        "an evaluation split by dataset, level or session), into --out")
     p.add_argument("--out", type=Path, default=None, help="result folder (default: outputs/eval-<time>)")
     p.add_argument("--force", action="store_true",
                    help="allow writing into an existing, non-empty result folder (reuses its odometry cache)")
@@ -131,7 +136,15 @@ def main(argv: list[str] | None = None) -> int:
 def _main(args: argparse.Namespace) -> int:
     try:
         config = config_from_args(args)
-        records = run_eval(config, progress=lambda text: print(f"lsq-calib eval: {text}", file=sys.stderr, flush=True))
+        if args.merge:
+            records = merge_results(args.merge)
+            config = merged_config(records, config)
+            out_dir = prepare_out_dir(config.out, "eval", config.force)
+            write_json(out_dir / "eval_config.json", {**asdict(config), "merged_from": [str(d) for d in args.merge]})
+            write_tables(records, config, out_dir)
+        else:
+            records = run_eval(config, progress=lambda text: print(f"lsq-calib eval: {text}", file=sys.stderr,
+                                                                   flush=True))
     except LsqCalibError as exc:
         print(f"lsq-calib eval: error: {exc}".splitlines()[0], file=sys.stderr)
         return exc.exit_code

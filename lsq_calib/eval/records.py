@@ -1,12 +1,17 @@
 """The outcome of one calibration run of the evaluation: :class:`RunRecord`, one row of ``results.csv``."""
 from __future__ import annotations
 
+import csv
+import math
 import resource
+from collections.abc import Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ..errors import InputError
 from ..geometry import se3_inverse, se3_log
 
 #: the six axes of the per-axis columns: translation, then rotation, camera frame
@@ -129,6 +134,72 @@ class RunRecord:
         })
         row.update({f"time_{phase}_s": seconds for phase, seconds in self.phase_s})
         return row
+
+
+def _floats(text: str) -> tuple[float, ...]:
+    return tuple(float(v) for v in text.split()) if text.strip() else ()
+
+
+def _parts(text: str) -> tuple[str, ...]:
+    return tuple(text.split(" | ")) if text else ()
+
+
+def record_from_row(row: Mapping[str, str]) -> RunRecord:
+    """The :class:`RunRecord` of one ``results.csv`` row (the inverse of :meth:`RunRecord.as_row`).
+
+    Raises
+    ------
+    KeyError : a column the record needs is missing; ValueError : a cell does not parse.
+    """
+    def num(key: str) -> float:
+        return float(row[key]) if row[key] != "" else math.nan
+
+    def flag(key: str) -> bool | None:
+        return None if row[key] == "" else bool(int(row[key]))
+
+    phases = tuple((k[len("time_"):-len("_s")], num(k)) for k in row
+                   if k.startswith("time_") and k.endswith("_s") and row[k] != "")
+    return RunRecord(
+        dataset=row["dataset"], dataset_spec=row["dataset_spec"], sequence=row["sequence"],
+        n_frames=int(row["n_frames"]), pose_source=row["pose_source"], ablation=row["ablation"],
+        start=row["start"], start_group=row["start_group"], start_index=int(row["start_index"]),
+        perturbation_deg=num("perturbation_deg"), perturbation_m=num("perturbation_m"),
+        calibration_seed=int(row["calibration_seed"]), status=row["status"], error=row["error"],
+        E_r_deg=num("E_r_deg"), E_t_m=num("E_t_m"), E_r_init_deg=num("E_r_init_deg"), E_t_init_m=num("E_t_init_m"),
+        rotation_axes_deg=tuple(num(f"err_{a}_deg") for a in ("rx", "ry", "rz")),  # type: ignore[arg-type]
+        translation_axes_m=tuple(num(f"err_{a}_m") for a in ("tx", "ty", "tz")),  # type: ignore[arg-type]
+        std_translation_m=tuple(num(f"std_{a}_m") for a in ("tx", "ty", "tz")),  # type: ignore[arg-type]
+        std_rotation_deg=tuple(num(f"std_{a}_deg") for a in ("rx", "ry", "rz")),  # type: ignore[arg-type]
+        within_2sigma=tuple(flag(f"within_2sigma_{a}") for a in AXES),
+        converged=bool(int(row["converged"])), success=bool(int(row["success"])),
+        wall_time_s=num("wall_time_s"), peak_rss_mib=num("peak_rss_process_mib"), n_gaussians=int(row["n_gaussians"]),
+        warnings=_parts(row["warnings"]), T_cam_lidar=_floats(row["T_cam_lidar_row_major"]),
+        T_cam_lidar_init=_floats(row["T_cam_lidar_init_row_major"]), verdict=row["verdict"],
+        verdict_reasons=_parts(row["verdict_reasons"]), phase_s=phases,
+    )
+
+
+def read_results_csv(path: Path) -> list[RunRecord]:
+    """The records of a ``results.csv`` written by :func:`~lsq_calib.eval.tables.write_results_csv`.
+
+    Raises
+    ------
+    InputError : the file is missing, unreadable, or not a results table (naming the row).
+    """
+    try:
+        with path.open(newline="") as f:
+            rows = list(csv.DictReader(f))
+    except OSError as exc:
+        raise InputError(path, f"cannot read the results table ({exc.strerror or exc})") from None
+    records = []
+    for k, row in enumerate(rows, start=2):  # line 1 is the header
+        try:
+            records.append(record_from_row(row))
+        except KeyError as exc:
+            raise InputError(path, f"not a results table of lsq-calib eval: no column {exc}") from None
+        except (ValueError, TypeError) as exc:
+            raise InputError(path, f"line {k}: a cell does not parse ({exc})") from None
+    return records
 
 
 def peak_rss_mib() -> float:
