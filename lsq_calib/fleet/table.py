@@ -155,7 +155,7 @@ def extrinsic_plot(records: list[JobRecord], jobs: list[Job], width: int = 1200,
     """(height, width, 3) uint8 RGB picture of :func:`plot_series` (``None`` without vehicles and dates)."""
     import cv2
 
-    from ..viz import _text
+    from ..viz import put_text
 
     series = plot_series(records, jobs)
     if not series:
@@ -164,7 +164,7 @@ def extrinsic_plot(records: list[JobRecord], jobs: list[Job], width: int = 1200,
     t0, t1 = min(dated), max(dated)
     span = max((t1 - t0).total_seconds() / 86400.0, 1e-9)
     img = np.full((height, width, 3), 255, np.uint8)
-    _text(img, "extrinsic per vehicle over time: xi = log(T_cam_lidar inv(T_base)), camera frame, 1-sigma bars "
+    put_text(img, "extrinsic per vehicle over time: xi = log(T_cam_lidar inv(T_base)), camera frame, 1-sigma bars "
           "(base: the vehicle's reference, else its first result)", (20, 22), 0.46)
     left, right, top, bottom = 70, width - 170, 45, height - 45
     cols, rows_n = 3, 2
@@ -178,7 +178,7 @@ def extrinsic_plot(records: list[JobRecord], jobs: list[Job], width: int = 1200,
         y0 = top + (axis // cols) * (ph + gap_y) + 14
         x1, y1 = x0 + pw, y0 + ph - 14
         cv2.rectangle(img, (x0, y0), (x1, y1), (120, 120, 120), 1)
-        _text(img, names[axis], (x0, y0 - 6), 0.45)
+        put_text(img, names[axis], (x0, y0 - 6), 0.45)
         lo_hi = [v for pts in series.values() for _, xi, s in pts for v in (xi[axis] - s[axis], xi[axis] + s[axis])
                  if math.isfinite(v)]
         lo, hi = (min(lo_hi), max(lo_hi)) if lo_hi else (-1.0, 1.0)
@@ -193,7 +193,7 @@ def extrinsic_plot(records: list[JobRecord], jobs: list[Job], width: int = 1200,
         for value in (lo + pad, 0.0, hi - pad) if lo < 0 < hi else (lo + pad, hi - pad):
             y = px(0.0, value)[1]
             cv2.line(img, (x0, y), (x1, y), (225, 225, 225) if value else (170, 170, 170), 1)
-            _text(img, f"{value:.3g}", (x0 - 52, y + 4), 0.36)
+            put_text(img, f"{value:.3g}", (x0 - 52, y + 4), 0.36)
         for vehicle, pts in series.items():
             c = colour[vehicle]
             drawn = [(px(d, xi[axis]), s[axis]) for d, xi, s in pts if math.isfinite(xi[axis])]
@@ -211,14 +211,14 @@ def extrinsic_plot(records: list[JobRecord], jobs: list[Job], width: int = 1200,
                     cv2.line(img, (p[0] - 4, ya), (p[0] + 4, ya), c, 1)
                     cv2.line(img, (p[0] - 4, yb), (p[0] + 4, yb), c, 1)
                 cv2.circle(img, p, 4, c, -1, cv2.LINE_AA)
-        _text(img, f"{t0:%Y-%m-%d}", (x0, y1 + 16), 0.36, (90, 90, 90))
+        put_text(img, f"{t0:%Y-%m-%d}", (x0, y1 + 16), 0.36, (90, 90, 90))
         if span > 1e-6:
-            _text(img, f"{t1:%Y-%m-%d}", (x1 - 75, y1 + 16), 0.36, (90, 90, 90))
+            put_text(img, f"{t1:%Y-%m-%d}", (x1 - 75, y1 + 16), 0.36, (90, 90, 90))
     for k, vehicle in enumerate(series):
         y = top + 20 + 20 * k
         cv2.circle(img, (right + 25, y - 4), 5, colour[vehicle], -1, cv2.LINE_AA)
-        _text(img, vehicle[:18], (right + 36, y), 0.42)
+        put_text(img, vehicle[:18], (right + 36, y), 0.42)
     y = top + 20 + 20 * len(series)
     cv2.drawMarker(img, (right + 25, y - 4), (214, 39, 40), cv2.MARKER_TILTED_CROSS, 10, 2)
-    _text(img, "job error", (right + 36, y), 0.42)
+    put_text(img, "job error", (right + 36, y), 0.42)
     return img
