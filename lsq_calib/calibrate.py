@@ -75,6 +75,7 @@ from .schedule import (
     Stage,
     build_schedule,
 )
+from .search import coarse_rotation_search
 from .solver import ParameterBlock, SolveResult, SolverOptions, Term, solve
 from .verdict import (
     DEFAULT_START_UNCERTAINTY,
@@ -654,11 +655,21 @@ def calibrate(
 
     t = time.perf_counter()
     blocks = {name: ParameterBlock(name, v) for name, v in proxy_values(proxy).items()}
-    blocks[EXTRINSIC] = ParameterBlock.se3(EXTRINSIC, T_init)
+    start = start_uncertainty or DEFAULT_START_UNCERTAINTY
+    T_first = T_init
+    if config.schedule.coarse_search_step_deg > 0 and data.edge_term:
+        say("coarse rotation search")
+        search = coarse_rotation_search(data.camera, T_init, data.edges, start, config.schedule.coarse_search_step_deg)
+        T_first = search.T_cam_lidar
+        decisions.update(coarse_search_turned_deg=search.turned_deg, coarse_search_score=[search.score_start,
+                                                                                          search.score_best])
+        if sequence.T_cam_lidar_gt is not None:
+            err = calibration_error(T_first, sequence.T_cam_lidar_gt)
+            log.info("error against the ground truth: E_r %.4f deg, E_t %.4f m", err.rotation_deg, err.translation_m)
+    blocks[EXTRINSIC] = ParameterBlock.se3(EXTRINSIC, T_first)
     # one uniform key per Gaussian for the weighted draws of observations: the selection then
     # changes between rounds only where visibility or image gradients change
     priority = np.random.default_rng(config.seed).uniform(1e-12, 1.0, size=len(proxy.means))
-    start = start_uncertainty or DEFAULT_START_UNCERTAINTY
     ctx = StageContext(config, proxy, priority, window, sequence.T_cam_lidar_gt, T_init, start)
     state = run_schedule(schedule, data, RunState(blocks), ctx, say)
     log.info("visibility depth maps: %d rendered, %d reused", state.depth_maps.renders, state.depth_maps.reuses)

@@ -61,6 +61,10 @@ class ScheduleConfig:
         the image terms with the geometry fixed. ``False``: one joint LM over every block and
         every term per round (the paper's "Base").
     joint_iterations : LM iterations of one joint stage (``decoupled=False``).
+    coarse_search_step_deg : before the LM stages, turn the start to the best rotation of a grid
+        of this step (degrees) over the start's stated uncertainty, scored by the truncated edge
+        distance (:mod:`lsq_calib.search`; needs the edge term). 0: off (the default; measured on
+        a few starts only, docs/results.md).
     """
 
     pyramid_scales: tuple[float, ...] = (0.25, 0.5, 1.0)
@@ -76,6 +80,7 @@ class ScheduleConfig:
     step_tol_fraction: float = 0.1
     decoupled: bool = True
     joint_iterations: int = 10
+    coarse_search_step_deg: float = 0.0
 
     def __post_init__(self) -> None:
         scales = self.pyramid_scales
@@ -94,6 +99,8 @@ class ScheduleConfig:
         _check("schedule", "step_tol_fraction", _finite(self.step_tol_fraction) and self.step_tol_fraction >= 0,
                "a number >= 0", self.step_tol_fraction)
         _check("schedule", "decoupled", isinstance(self.decoupled, bool), "true or false", self.decoupled)
+        _check("schedule", "coarse_search_step_deg", _finite(self.coarse_search_step_deg)
+               and self.coarse_search_step_deg >= 0, "a number of degrees >= 0", self.coarse_search_step_deg)
 
 
 @dataclass(frozen=True)
