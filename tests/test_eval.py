@@ -289,7 +289,8 @@ def test_noise_sweep_levels_hold_only_without_unflagged_wrong_answers(evaluated,
     assert [(lv.holds, lv.n_calibrated_wrong) for lv in raised] == [(True, 0), (False, 1)]
     lines = E.sweep_markdown(levels)
     assert "| synthetic:default | 3 deg / 0.3 m | 2 | 0.630 | 0.060 - 1.200 |" in "\n".join(lines)
-    assert f"- {template.dataset}: every level up to 2 deg / 0.2 m holds" in lines
+    assert f"- {template.dataset}: every level up to 2 deg / 0.2 m holds; every start within up to 1 deg / 0.1 m" in lines
+    assert E.largest_holding_level(levels, template.dataset, within=True).label == "1 deg / 0.1 m"
     image = E.sweep_plot(levels)
     assert image.shape == (470, 1100, 3) and image.dtype == np.uint8 and (image < 255).any()
     assert E.sweep_levels(runs, replace(config, perturbations=((1, 0.1),))) == []  # one size: no sweep

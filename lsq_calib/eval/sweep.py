@@ -112,11 +112,12 @@ def sweep_levels(records: Sequence[RunRecord], config: EvalConfig) -> list[Sweep
     return levels
 
 
-def largest_holding_level(levels: Sequence[SweepLevel], dataset: str) -> SweepLevel | None:
-    """The largest level of ``dataset`` up to which every level holds (``None``: the smallest fails)."""
+def largest_holding_level(levels: Sequence[SweepLevel], dataset: str, within: bool = False) -> SweepLevel | None:
+    """The largest level of ``dataset`` up to which every level holds, or with ``within`` up to
+    which every run ends within the thresholds (``None``: the smallest level does not)."""
     best = None
     for level in (lv for lv in levels if lv.dataset == dataset):
-        if not level.holds:
+        if not (level.n_within == len(level.runs) if within else level.holds):
             break
         best = level
     return best
@@ -144,8 +145,11 @@ def sweep_markdown(levels: Sequence[SweepLevel]) -> list[str]:
     lines.append("")
     for dataset in dict.fromkeys(lv.dataset for lv in levels):
         best = largest_holding_level(levels, dataset)
+        inside = largest_holding_level(levels, dataset, within=True)
         lines.append(f"- {dataset}: " + (f"every level up to {best.label} holds" if best is not None
-                                         else "the smallest level does not hold"))
+                                         else "the smallest level does not hold")
+                     + "; " + (f"every start within up to {inside.label}" if inside is not None
+                               else "a start of the smallest level ends outside"))
     first = levels[0]
     lines += ["", f"within: E_r <= {first.success_rotation_deg:g} deg and E_t <= {first.success_translation_m:g} m; "
               "failed: the verdict is `failed` (or the run raised); a level holds when each of its runs is within "
