@@ -14,8 +14,8 @@ the image or falls behind the camera scores 1. A truncated score lets go of the 
 edge is elsewhere, which a least-squares cost cannot. The candidates turn the start about the
 camera centre (``T = [dR | 0] T_start``, as the edges-only stage does) by rotation vectors on a
 cube grid of ``step`` degrees, half-width the start's stated rotation uncertainty plus the turn
-its translation uncertainty can mimic (:func:`lsq_calib.verdict.beyond_start`'s bound for
-rotation-only stages), then a grid of a quarter step around the best. The translation is not
+its translation uncertainty can mimic (:func:`lsq_calib.verdict.turn_allowed_deg`, the bound
+of the rotation-only stages), then a grid of a quarter step around the best. The translation is not
 searched: the LM stages that follow fit it.
 """
 from __future__ import annotations
@@ -30,7 +30,7 @@ import numpy as np
 from .camera import Camera
 from .features.edges import distance_field, points_in_view
 from .geometry import so3_exp
-from .verdict import EDGE_DEPTH_M, ESTIMATE_SLACK_DEG, StartUncertainty
+from .verdict import StartUncertainty, turn_allowed_deg
 
 log = logging.getLogger(__name__)
 
@@ -118,7 +118,7 @@ def coarse_rotation_search(camera: Camera, T_cam_lidar: np.ndarray, edges: dict[
         fields.append(distance_field(image_edges, SEARCH_TAU_PX, smooth_sigma=0.0))
     p_cam, frame_of = np.concatenate(points), np.concatenate(frame)
     field_stack = np.ascontiguousarray(np.stack(fields), dtype=np.float32)
-    half = start.rotation_deg + ESTIMATE_SLACK_DEG + math.degrees(math.atan(start.translation_m / EDGE_DEPTH_M))
+    half = turn_allowed_deg(start)
     per_side = (int(MAX_CANDIDATES ** (1 / 3) + 1e-9) - 1) // 2  # ticks on each side of 0 at most
     step = max(step_deg, half / per_side)
 

@@ -90,10 +90,15 @@ def beyond_start(moved_deg: float, moved_m: float, start: StartUncertainty, rota
     (measured on the KITTI sample from 2 deg / 0.2 m starts: turns of 1.3-3.2 deg that bring
     the rotation from 2.0 to 1.2-1.8 deg; bound 3.6 deg).
     """
-    allowed_deg = start.rotation_deg + ESTIMATE_SLACK_DEG
-    if rotation_only:
-        allowed_deg += math.degrees(math.atan(start.translation_m / EDGE_DEPTH_M))
+    allowed_deg = turn_allowed_deg(start) if rotation_only else start.rotation_deg + ESTIMATE_SLACK_DEG
     return moved_deg > allowed_deg or moved_m > start.translation_m + ESTIMATE_SLACK_M
+
+
+def turn_allowed_deg(start: StartUncertainty) -> float:
+    """How far a rotation-only stage may turn the start, degrees: its rotation uncertainty (plus
+    the estimate's own slack) and the turn its translation uncertainty looks like at
+    :data:`EDGE_DEPTH_M`."""
+    return start.rotation_deg + ESTIMATE_SLACK_DEG + math.degrees(math.atan(start.translation_m / EDGE_DEPTH_M))
 
 
 @dataclass(frozen=True)
