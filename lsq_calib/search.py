@@ -29,7 +29,7 @@ import numpy as np
 
 from .camera import Camera
 from .features.edges import distance_field, points_in_view
-from .geometry import so3_exp
+from .geometry import rotation_angle_deg, so3_exp
 from .verdict import StartUncertainty, turn_allowed_deg
 
 log = logging.getLogger(__name__)
@@ -95,7 +95,7 @@ def _grid(half_deg: float, step_deg: float) -> np.ndarray:
     n = int(math.floor(half_deg / step_deg + 1e-9))
     ticks = np.radians(step_deg * np.arange(-n, n + 1))
     vectors = np.stack(np.meshgrid(ticks, ticks, ticks, indexing="ij"), axis=-1).reshape(-1, 3)
-    return np.stack([so3_exp(w) for w in vectors])
+    return so3_exp(vectors)
 
 
 def coarse_rotation_search(camera: Camera, T_cam_lidar: np.ndarray, edges: dict[int, tuple[np.ndarray, np.ndarray]],
@@ -137,7 +137,7 @@ def coarse_rotation_search(camera: Camera, T_cam_lidar: np.ndarray, edges: dict[
     T = np.eye(4)
     T[:3, :3] = dR
     T_best = T @ T_cam_lidar
-    turned = math.degrees(math.acos(float(np.clip(0.5 * (np.trace(dR) - 1.0), -1.0, 1.0))))
+    turned = float(rotation_angle_deg(dR))
     result = SearchResult(T_best, s_start, float(min(s_fine[k], s_start)), turned, len(first) + len(fine), len(p_cam))
     log.info("coarse rotation search: %d candidates (step %.2f deg over +-%.1f deg), %d edge points: score %.4f -> "
              "%.4f, turned %.2f deg", result.n_candidates, step, half, result.n_points, s_start, result.score_best,

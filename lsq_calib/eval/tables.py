@@ -124,7 +124,7 @@ def summary_rows(records: list[RunRecord], config: EvalConfig) -> list[SummaryRo
         datasets = _ordered(r.dataset for r in records)
         for dataset in datasets + (["Average"] if len(datasets) > 1 else []):
             for ablation in ablations:
-                of = [r for r in records if r.ablation == ablation and dataset in ("Average", r.dataset)]
+                of = _component_runs(records, dataset, ablation)
                 if of:
                     rows.append(summarise(of, "components", dataset, "all", ablation, config.ablation_config(ablation)))
     return rows
@@ -156,11 +156,15 @@ def _stat_cells(row: SummaryRow) -> list[str]:
             str(row.n_failed)]
 
 
+def _component_runs(records: list[RunRecord], dataset: str, ablation: str) -> list[RunRecord]:
+    """The runs of one component-table row (``dataset`` "Average": every dataset's)."""
+    return [r for r in records if r.ablation == ablation and dataset in ("Average", r.dataset)]
+
+
 def _verdicts(records: list[RunRecord], row: SummaryRow) -> str:
     """``"3 calibrated, 1 failed"``: the verdicts of a component row's runs (``raised``: no result)."""
-    of = [r for r in records if r.ablation == row.ablation and row.dataset in ("Average", r.dataset)]
     counts: dict[str, int] = {}
-    for r in of:
+    for r in _component_runs(records, row.dataset, row.ablation):
         name = (r.verdict or "no verdict") if r.ok else "raised"
         counts[name] = counts.get(name, 0) + 1
     return ", ".join(f"{n} {name}" for name, n in counts.items())
