@@ -22,6 +22,7 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "no-soft-mask": {"depth.soft_mask": False},
     "no-edges": {"image.edges": False},
     "rendered-photometric": {"experimental.rendered_photometric": True},
+    "no-grid-start": {"schedule.coarse_search_step_deg": 0.0},
 }
 
 #: what each ablation does, for ``--help``
@@ -33,6 +34,7 @@ DESCRIPTIONS: dict[str, str] = {
     "no-soft-mask": "dense depth without the volumetric soft mask",
     "no-edges": "no LiDAR-to-image edge alignment term",
     "rendered-photometric": "the paper's rendered photometric term instead of photo-consistency",
+    "no-grid-start": "the LM stages from the start itself, without the rotation grid search before them",
 }
 
 #: names of earlier versions -> why they are gone

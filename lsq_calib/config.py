@@ -63,8 +63,7 @@ class ScheduleConfig:
     joint_iterations : LM iterations of one joint stage (``decoupled=False``).
     coarse_search_step_deg : before the LM stages, turn the start to the best rotation of a grid
         of this step (degrees) over the start's stated uncertainty, scored by the truncated edge
-        distance (:mod:`lsq_calib.search`; needs the edge term). 0: off (the default; measured on
-        a few starts only, docs/results.md).
+        distance (:mod:`lsq_calib.search`; needs the edge term). 0: off.
     """
 
     pyramid_scales: tuple[float, ...] = (0.25, 0.5, 1.0)
@@ -80,7 +79,7 @@ class ScheduleConfig:
     step_tol_fraction: float = 0.1
     decoupled: bool = True
     joint_iterations: int = 10
-    coarse_search_step_deg: float = 0.0
+    coarse_search_step_deg: float = 1.0
 
     def __post_init__(self) -> None:
         scales = self.pyramid_scales

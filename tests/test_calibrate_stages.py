@@ -103,7 +103,7 @@ def test_configuration_is_small_and_documented() -> None:
     from lsq_calib import config as cfg
 
     names = cfg.user_fields()
-    assert len(names) <= 38, names  # 38: schedule.coarse_search_step_deg (a grid start, opt-in, 2026-12-18)
+    assert len(names) <= 38, names  # 38: schedule.coarse_search_step_deg (the grid start, 2026-12-18)
     for dotted in names:
         group, _, name = dotted.rpartition(".")
         owner = getattr(CalibrationConfig(), group) if group else CalibrationConfig()

@@ -186,7 +186,8 @@ def _config(*argv: str):
 def test_ablation_names_map_to_the_config() -> None:
     switches_off = [name for name in ABLATIONS if name.startswith("no-")]
     cal = _config("--ablation", ",".join(switches_off)).calibration
-    assert not (cal.schedule.decoupled or cal.depth.dense or cal.depth.soft_mask or cal.image.edges)
+    assert not (cal.schedule.decoupled or cal.depth.dense or cal.depth.soft_mask or cal.image.edges
+                or cal.schedule.coarse_search_step_deg)
     assert _config().calibration == CalibrationConfig() == _config("--ablation", "full").calibration
     assert _config("--ablation", "no-dense-depth").calibration.depth.soft_mask is True
     assert _config("--ablation", "rendered-photometric").calibration.experimental.rendered_photometric is True

@@ -174,6 +174,7 @@ def test_ablation_table_sets_the_nested_fields() -> None:
         "no-soft-mask": replace(base, depth=replace(base.depth, soft_mask=False)),
         "no-edges": replace(base, image=replace(base.image, edges=False)),
         "rendered-photometric": replace(base, experimental=replace(base.experimental, rendered_photometric=True)),
+        "no-grid-start": replace(base, schedule=replace(base.schedule, coarse_search_step_deg=0.0)),
     }
     assert list(ABLATIONS) == list(expected)
     for name, config in expected.items():

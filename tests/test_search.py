@@ -59,14 +59,15 @@ def test_nothing_better_keeps_the_start_and_the_grid_is_capped(scene) -> None:
     assert grid.shape == (125, 3, 3) and any(np.allclose(R, np.eye(3)) for R in grid)
 
 
-def test_calibrate_runs_the_search_when_asked(scene) -> None:
+def test_calibrate_runs_the_search_unless_turned_off(scene) -> None:
     seq, _ = scene
     config = tiny_calibration_config()
-    config = replace(config, schedule=replace(config.schedule, coarse_search_step_deg=1.0))
+    assert config.schedule.coarse_search_step_deg == 1.0  # on by default
     start = turned(seq.T_cam_lidar_gt, [1.0, 0.2, 0.1], 3.0)
     res = calibrate(seq, config, start, start_uncertainty=StartUncertainty(3.0, 0.05))
     assert res.decisions["coarse_search_turned_deg"] > 1.0
     assert res.error is not None and res.error.rotation_deg < 1.0
-    assert "coarse_search_turned_deg" not in calibrate(seq, tiny_calibration_config(), start).decisions
+    off = replace(config, schedule=replace(config.schedule, coarse_search_step_deg=0.0))
+    assert "coarse_search_turned_deg" not in calibrate(seq, off, start).decisions
     with pytest.raises(ConfigError, match="coarse_search_step_deg"):
         CalibrationConfig(schedule=ScheduleConfig(coarse_search_step_deg=-1.0))
