@@ -122,7 +122,7 @@ def test_fleet_table_and_plot(batch) -> None:
     for row, record in zip(rows[:3], records[:3]):
         T = np.array(record.T_cam_lidar).reshape(4, 4)
         assert float(row["tx_m"]) == pytest.approx(T[0, 3]) and float(row["tz_m"]) == pytest.approx(T[2, 3])
-        assert float(row["std_ty_m"]) == pytest.approx(record.std_translation_m[1])
+        assert float(row["std_ty_m"]) == pytest.approx(record.std_translation_m[1], nan_ok=True)  # NaN: no covariance
         assert float(row["time_s"]) > 0
     # the change against the reference: only the first row has one
     job = batch["jobs"][0]

@@ -102,6 +102,7 @@ def test_a_stage_that_walks_beyond_the_start_is_undone_and_fails_the_run(tiny_sc
     the image stage must move it farther than that, so the stage is undone and the run fails."""
     seq, _ = tiny_scene
     config = tiny_calibration_config()
+    config = replace(config, schedule=replace(config.schedule, coarse_search_step_deg=0.0))  # the LM stages from T_init
     T_init = perturb_extrinsic(seq.T_cam_lidar_gt, 1.0, 0.05, np.random.default_rng(3))
     tight = StartUncertainty(0.05, 0.005)
     res = C.calibrate(seq, config, T_init, start_uncertainty=tight)
