@@ -158,7 +158,8 @@ class CalibrationResult:
         window, edge term, pyramid scales), apart from what ``config`` asked for.
     timings_s : wall time per phase, s: ``proxy``, ``data`` (keyframes, images, edges),
         ``optimisation`` (split into ``geometry``, the geometry stages' LM, and ``image_stages``,
-        the rest), ``covariance``, ``verdict`` (its cross-check), ``total``.
+        the rest, which holds ``grid_start``, the rotation grid search, when it ran),
+        ``covariance``, ``verdict`` (its cross-check), ``total``.
     n_gaussians : size of the proxy.
     config : the configuration passed in.
     proxy : the final proxy (geometry and appearance).
@@ -659,7 +660,9 @@ def calibrate(
     T_first = T_init
     if config.schedule.coarse_search_step_deg > 0 and data.edge_term:
         say("coarse rotation search")
+        t_search = time.perf_counter()
         search = coarse_rotation_search(data.camera, T_init, data.edges, start, config.schedule.coarse_search_step_deg)
+        timings["grid_start"] = time.perf_counter() - t_search
         T_first = search.T_cam_lidar
         decisions.update(coarse_search_turned_deg=search.turned_deg, coarse_search_score=[search.score_start,
                                                                                           search.score_best])

@@ -65,7 +65,7 @@ def test_calibrate_runs_the_search_unless_turned_off(scene) -> None:
     assert config.schedule.coarse_search_step_deg == 1.0  # on by default
     start = turned(seq.T_cam_lidar_gt, [1.0, 0.2, 0.1], 3.0)
     res = calibrate(seq, config, start, start_uncertainty=StartUncertainty(3.0, 0.05))
-    assert res.decisions["coarse_search_turned_deg"] > 1.0
+    assert res.decisions["coarse_search_turned_deg"] > 1.0 and res.timings_s["grid_start"] > 0
     assert res.error is not None and res.error.rotation_deg < 1.0
     off = replace(config, schedule=replace(config.schedule, coarse_search_step_deg=0.0))
     assert "coarse_search_turned_deg" not in calibrate(seq, off, start).decisions
