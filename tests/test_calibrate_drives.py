@@ -41,9 +41,10 @@ def test_traffic_crawl_is_never_calibrated_while_wrong(traffic_runs) -> None:
 
 @pytest.mark.slow
 def test_traffic_crawl_calibrates_from_three_starts(traffic_runs) -> None:
-    """Issue 16's target: every run `calibrated` within 0.15 deg / 3 cm. Measured (2026-12-17,
-    edge loss threshold 1.5 px): 0.069-0.073 deg / 2.36-2.39 cm, sigmas 0.9-1.3 cm; with the
-    threshold at 0.4 px the same answers read sigmas of 0.10-0.23 m (poorly constrained)."""
+    """Issue 16's target: every run `calibrated` within 0.15 deg / 3 cm. Measured (2026-12-18,
+    with the grid start): 0.062-0.065 deg / 2.33-2.37 cm, sigmas 0.8-1.3 cm (0.069-0.073 deg /
+    2.36-2.39 cm without it); with the edge loss threshold at 0.4 px instead of 1.5 px the
+    answers read sigmas of 0.10-0.23 m (poorly constrained)."""
     assert all(status == "calibrated" and e_r <= 0.15 and e_t <= 0.03 for status, e_r, e_t, _ in traffic_runs)
 
 
