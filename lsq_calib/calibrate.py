@@ -78,9 +78,13 @@ from .schedule import (
 from .search import coarse_rotation_search
 from .solver import ParameterBlock, SolveResult, SolverOptions, Term, solve
 from .verdict import (
+    BASIN_DEG,
+    BASIN_M,
     DEFAULT_START_UNCERTAINTY,
     StartUncertainty,
+    Status,
     Verdict,
+    beyond_basin,
     beyond_start,
     edges_worse,
     judge,
@@ -623,6 +627,7 @@ def calibrate(
     DivergedError : the optimisation produced non-finite values.
     """
     t_start = time.perf_counter()
+    given = sequence
     timings: dict[str, float] = {}
     T_init, T_world_lidar = _inputs(sequence, T_cam_lidar_init)
     check_frame_count(len(sequence), config, sequence.name)
@@ -693,7 +698,37 @@ def calibrate(
     timings["verdict"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t_start
     log.info("verdict: %s%s", verdict.status.value, "".join(f"; {r}" for r in verdict.reasons))
-    return _result(sequence, config, state, proxy, uncertainty, T_init, tuple(findings), verdict, decisions, timings)
+    result = _result(sequence, config, state, proxy, uncertainty, T_init, tuple(findings), verdict, decisions, timings)
+    return _far_move_consensus(result, given, config, progress, start)
+
+
+def _far_move_consensus(result: CalibrationResult, sequence: Sequence, config: CalibrationConfig,
+                        progress: ProgressCallback | None, start: StartUncertainty) -> CalibrationResult:
+    """``result``, or the consensus of ``schedule.far_move_starts`` starts when its answer lies
+    beyond one LM basin from its start (:func:`~lsq_calib.verdict.beyond_basin`) and nothing
+    failed it already: the start and draws around it (:func:`lsq_calib.multistart.start_extrinsics`),
+    each run with this check off. Its ``timings_s`` gain ``far_move_starts`` (the extra runs, s),
+    included in ``total``."""
+    n_starts = config.schedule.far_move_starts
+    checks = result.verdict.checks
+    if (n_starts <= 1 or result.verdict.status is Status.FAILED
+            or not beyond_basin(checks["moved_deg"], checks["moved_m"])):
+        return result
+    from .multistart import consensus, start_extrinsics  # it builds on calibrate()
+
+    log.warning("the answer lies %.2f deg / %.3f m from the start, beyond one basin (%g deg / %g m): %d more starts "
+                "to check that it is the right minimum", checks["moved_deg"], checks["moved_m"], BASIN_DEG, BASIN_M,
+                n_starts - 1)
+    one_start = replace(config, schedule=replace(config.schedule, far_move_starts=1))
+    t = time.perf_counter()
+    runs = [result]
+    for k, T0 in enumerate(start_extrinsics(result.T_cam_lidar_init, n_starts, start, config.seed)[1:], start=1):
+        say = None if progress is None else (lambda text, k=k: progress(f"check start {k + 1}/{n_starts}: {text}"))
+        runs.append(calibrate(sequence, replace(one_start, seed=config.seed + k), T0, say, start_uncertainty=start))
+    extra = time.perf_counter() - t
+    best = consensus(runs)
+    timings = {**best.timings_s, "far_move_starts": extra, "total": result.timings_s["total"] + extra}
+    return replace(best, timings_s=timings)
 
 
 def edge_cross_check(data: FrameData, level: Level, T_cam_lidar: np.ndarray, config: CalibrationConfig

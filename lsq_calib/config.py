@@ -64,6 +64,10 @@ class ScheduleConfig:
     coarse_search_step_deg : before the LM stages, turn the start to the best rotation of a grid
         of this step (degrees) over the start's stated uncertainty, scored by the truncated edge
         distance (:mod:`lsq_calib.search`; needs the edge term). 0: off.
+    far_move_starts : when the answer lies farther from the start than one LM basin
+        (:func:`lsq_calib.verdict.beyond_basin`), calibrate from this many starts in all (the
+        given one and draws around it, :mod:`lsq_calib.multistart`) and return their consensus,
+        ``failed`` when they disagree. 1: off (one start, whatever its move).
     """
 
     pyramid_scales: tuple[float, ...] = (0.25, 0.5, 1.0)
@@ -80,6 +84,7 @@ class ScheduleConfig:
     decoupled: bool = True
     joint_iterations: int = 10
     coarse_search_step_deg: float = 1.0
+    far_move_starts: int = 3
 
     def __post_init__(self) -> None:
         scales = self.pyramid_scales
@@ -88,6 +93,8 @@ class ScheduleConfig:
         _check("schedule", "edges_only_below_scale", _finite(self.edges_only_below_scale)
                and self.edges_only_below_scale >= 0, "a number >= 0", self.edges_only_below_scale)
         _check("schedule", "max_rounds", _count(self.max_rounds, 1), "an integer >= 1", self.max_rounds)
+        _check("schedule", "far_move_starts", _count(self.far_move_starts, 1), "an integer >= 1",
+               self.far_move_starts)
         _check("schedule", "max_frames", _count(self.max_frames, 2), "an integer >= 2", self.max_frames)
         for name in ("geometry_iterations", "image_iterations", "joint_iterations"):
             _check("schedule", name, _count(getattr(self, name), 0), "an integer >= 0", getattr(self, name))

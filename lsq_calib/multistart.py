@@ -82,13 +82,21 @@ def calibrate_starts(sequence: Sequence, config: CalibrationConfig, T_cam_lidar_
     if not (isinstance(n_starts, int) and n_starts >= 1):
         raise ConfigError(f"--starts must be an integer >= 1, got {n_starts!r}")
     start = start_uncertainty or DEFAULT_START_UNCERTAINTY
+    one_start = replace(config, schedule=replace(config.schedule, far_move_starts=1))  # the starts are these
     runs = []
     for k, T0 in enumerate(start_extrinsics(T_cam_lidar_init, n_starts, start, config.seed)):
         log.info("start %d of %d", k + 1, n_starts)
         say = None if progress is None else (lambda text, k=k: progress(f"start {k + 1}/{n_starts}: {text}"))
-        runs.append(calibrate(sequence, replace(config, seed=config.seed + k), T0, say, start_uncertainty=start))
+        runs.append(calibrate(sequence, replace(one_start, seed=config.seed + k), T0, say, start_uncertainty=start))
+    return consensus(runs), runs
+
+
+def consensus(runs: list[CalibrationResult]) -> CalibrationResult:
+    """The medoid of ``runs``, carrying their spread in its verdict's checks (``multistart``);
+    ``failed`` (:attr:`~lsq_calib.findings.FindingKind.STARTS_DISAGREE`) when they disagree."""
+    n_starts = len(runs)
     if n_starts == 1:
-        return runs[0], runs
+        return runs[0]
     s = spread(runs)
     best = runs[s.consensus]
     figures = {"starts": n_starts, "spread_deg": s.max_rotation_deg, "spread_m": s.max_translation_m,
@@ -101,4 +109,4 @@ def calibrate_starts(sequence: Sequence, config: CalibrationConfig, T_cam_lidar_
             f"(agreement needs {AGREE_DEG:g} deg / {AGREE_M:g} m): the data do not single out one extrinsic",
             figures))
     verdict = judge(findings, {**best.verdict.checks, "multistart": figures})
-    return replace(best, findings=tuple(findings), verdict=verdict), runs
+    return replace(best, findings=tuple(findings), verdict=verdict)

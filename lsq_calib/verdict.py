@@ -44,6 +44,11 @@ AGREE_DEG, AGREE_M = 0.5, 0.1
 #: two image terms count as disagreeing
 DISAGREE_SIGMAS = 3.0
 
+#: one LM basin on real data, deg and m: on the KITTI sample every start 2 deg / 0.2 m and
+#: 3 deg / 0.3 m off converged, while from 5 deg / 0.5 m two of three settled in wrong minima
+#: (8.7 deg / 0.83 m and 5.5 deg / 0.79 m off) that every single-run check accepted
+BASIN_DEG, BASIN_M = 3.0, 0.3
+
 #: exit codes of the CLI per status (failed results still write their files first)
 EXIT_CODES = {"calibrated": 0, "poorly_constrained": 4, "failed": 6}
 
@@ -92,6 +97,14 @@ def beyond_start(moved_deg: float, moved_m: float, start: StartUncertainty, rota
     """
     allowed_deg = turn_allowed_deg(start) if rotation_only else start.rotation_deg + ESTIMATE_SLACK_DEG
     return moved_deg > allowed_deg or moved_m > start.translation_m + ESTIMATE_SLACK_M
+
+
+def beyond_basin(moved_deg: float, moved_m: float) -> bool:
+    """Whether an answer ``moved_deg`` / ``moved_m`` from its start lies beyond one LM basin
+    (:data:`BASIN_DEG`, :data:`BASIN_M`, plus the estimate's own slack): the run then crossed
+    ground where other minima lie, and only runs from other starts can tell whether it found
+    the right one."""
+    return moved_deg > BASIN_DEG + ESTIMATE_SLACK_DEG or moved_m > BASIN_M + ESTIMATE_SLACK_M
 
 
 def turn_allowed_deg(start: StartUncertainty) -> float:
