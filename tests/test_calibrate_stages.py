@@ -103,7 +103,8 @@ def test_configuration_is_small_and_documented() -> None:
     from lsq_calib import config as cfg
 
     names = cfg.user_fields()
-    assert len(names) <= 38, names  # 38: schedule.coarse_search_step_deg (the grid start, 2026-12-18)
+    # 38: schedule.coarse_search_step_deg (the grid start), 39: schedule.far_move_starts (2026-12-18)
+    assert len(names) <= 39, names
     for dotted in names:
         group, _, name = dotted.rpartition(".")
         owner = getattr(CalibrationConfig(), group) if group else CalibrationConfig()

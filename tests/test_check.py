@@ -95,7 +95,8 @@ def test_no_covariance_cannot_tell() -> None:
 def test_short_schedule_and_frames(tiny_scene) -> None:
     short = check_calibration_config(CalibrationConfig(), CheckConfig(frames=6, max_rounds=2), 5)
     s = short.schedule
-    assert (s.pyramid_scales, s.max_rounds, s.max_frames, s.coarse_search_step_deg) == ((1.0,), 2, 5, 0.0)
+    assert (s.pyramid_scales, s.max_rounds, s.max_frames, s.coarse_search_step_deg, s.far_move_starts) == (
+        (1.0,), 2, 5, 0.0, 1)
     assert short.image == CalibrationConfig().image  # only the schedule is cut
     seq, _ = tiny_scene
     assert list(check_frames(seq, CheckConfig(frames=6)).frame_ids) == [0, 1, 2]

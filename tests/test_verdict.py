@@ -21,6 +21,7 @@ from lsq_calib.verdict import (
     EDGE_WORSE_SLACK_PX,
     StartUncertainty,
     Status,
+    beyond_basin,
     beyond_start,
     edges_worse,
     judge,
@@ -141,6 +142,40 @@ def test_calibrate_starts_reports_the_spread_and_fails_when_starts_disagree(tiny
     assert best.status == "failed" or not disagree
     with pytest.raises(ConfigError):
         M.calibrate_starts(seq, tiny_calibration_config(), T_init, 0)
+
+
+def test_beyond_basin_at_the_measured_moves() -> None:
+    assert not beyond_basin(0.85, 0.286)  # the quick start's answer from its start
+    assert not beyond_basin(3.0, 0.3)  # the KITTI sample's 3 deg / 0.3 m starts, all converged
+    assert beyond_basin(4.0, 0.49)  # a wrong minimum of the KITTI sample from 5 deg / 0.5 m
+    assert beyond_basin(3.6, 0.0) and beyond_basin(0.0, 0.36)
+
+
+def test_an_answer_beyond_the_basin_is_checked_by_more_starts(tiny_scene, monkeypatch) -> None:
+    """Made to count every move as beyond the basin, a run on the tiny scene calibrates from two
+    more starts and returns their consensus (failed when they disagree); with the real basin its
+    1 deg / 5 cm move is not, and explicit multi-start runs never start more of their own."""
+    import lsq_calib.verdict as V
+
+    seq, _ = tiny_scene
+    config = tiny_calibration_config()
+    T_init = perturb_extrinsic(seq.T_cam_lidar_gt, 1.0, 0.05, np.random.default_rng(3))
+    stated = StartUncertainty(2.0, 0.2)
+    single = C.calibrate(seq, config, T_init, start_uncertainty=stated)
+    assert "far_move_starts" not in single.timings_s and "multistart" not in single.verdict.checks
+    monkeypatch.setattr(V, "BASIN_DEG", -1.0)
+    monkeypatch.setattr(V, "BASIN_M", -1.0)
+    checked = C.calibrate(seq, config, T_init, start_uncertainty=stated)
+    figures = checked.verdict.checks["multistart"]
+    assert figures["starts"] == 3 and len(figures["statuses"]) == 3
+    assert checked.timings_s["far_move_starts"] > 0 and checked.timings_s["total"] > checked.timings_s["far_move_starts"]
+    disagree = any(f.kind == FindingKind.STARTS_DISAGREE for f in checked.findings)
+    assert disagree == (figures["spread_deg"] > 0.5 or figures["spread_m"] > 0.1)
+    assert checked.status == "failed" or not disagree
+    off = replace(config, schedule=replace(config.schedule, far_move_starts=1))
+    assert "multistart" not in C.calibrate(seq, off, T_init, start_uncertainty=stated).verdict.checks
+    _, runs = M.calibrate_starts(seq, config, T_init, 2, stated)
+    assert all("far_move_starts" not in r.timings_s for r in runs)
 
 
 def test_terms_disagree_beyond_the_agreement_thresholds() -> None:

@@ -87,12 +87,13 @@ class CheckConfig:
 
 def check_calibration_config(calibration: CalibrationConfig, config: CheckConfig, n_frames: int) -> CalibrationConfig:
     """The short schedule: the finest level of ``calibration`` only, ``config.max_rounds`` rounds
-    at most, every selected frame a keyframe, and no grid start (the check fits locally around
-    the extrinsic in service)."""
+    at most, every selected frame a keyframe, no grid start and no extra starts after a far move
+    (the check fits locally around the extrinsic in service; a far move is its finding)."""
     s = calibration.schedule
     return replace(calibration, schedule=replace(s, pyramid_scales=(max(s.pyramid_scales),),
                                                  max_rounds=min(s.max_rounds, config.max_rounds),
-                                                 max_frames=max(2, n_frames), coarse_search_step_deg=0.0))
+                                                 max_frames=max(2, n_frames), coarse_search_step_deg=0.0,
+                                                 far_move_starts=1))
 
 
 def check_frames(sequence: Sequence, config: CheckConfig) -> Sequence:
