@@ -140,10 +140,13 @@ def test_synthetic_default_converges_from_2_deg_20_cm() -> None:
 def test_synthetic_default_converges_from_6_deg_60_cm() -> None:
     """Issue 20, the widened basin: a seeded start at exactly 6 deg / 0.6 m (that of
     ``--init perturb:6,0.6 --seed 0``) on the synthetic default ends calibrated within 0.2 deg and
-    3 cm (about 4 minutes here)."""
+    3 cm (about 4 minutes here). One start: the far-move check's extra starts are off, since this
+    guards the basin of a single run (the check has its own test in test_verdict.py)."""
     seq = load_synthetic()
     T_init = perturb_extrinsic(seq.T_cam_lidar_gt, 6.0, 0.6, np.random.default_rng(0))
-    res = C.calibrate(seq, C.CalibrationConfig(), T_init, start_uncertainty=StartUncertainty(6.0, 0.6))
+    config = C.CalibrationConfig()
+    config = replace(config, schedule=replace(config.schedule, far_move_starts=1))
+    res = C.calibrate(seq, config, T_init, start_uncertainty=StartUncertainty(6.0, 0.6))
     print(f"{res.status}, E_r {res.error.rotation_deg:.3f} deg, E_t {res.error.translation_m:.4f} m, "
           f"{res.timings_s['total']:.0f} s")
     assert res.error.rotation_deg < 0.2 and res.error.translation_m < 0.03, res.error
