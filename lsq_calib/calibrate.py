@@ -620,6 +620,10 @@ def calibrate(
         :data:`lsq_calib.verdict.DEFAULT_START_UNCERTAINTY`); a stage that takes the extrinsic
         beyond it is undone, and at the finest level that fails the result.
 
+    An answer that lies farther from the start than one LM basin, and is not already
+    ``failed``, is checked by ``schedule.far_move_starts - 1`` more runs from draws around the
+    start (:func:`lsq_calib.multistart.consensus`): it is ``failed`` when they disagree.
+
     Raises
     ------
     ConfigError : no poses, no initial extrinsic, a distorted camera.
@@ -707,8 +711,9 @@ def _far_move_consensus(result: CalibrationResult, sequence: Sequence, config: C
     """``result``, or the consensus of ``schedule.far_move_starts`` starts when its answer lies
     beyond one LM basin from its start (:func:`~lsq_calib.verdict.beyond_basin`) and nothing
     failed it already: the start and draws around it (:func:`lsq_calib.multistart.start_extrinsics`),
-    each run with this check off. Its ``timings_s`` gain ``far_move_starts`` (the extra runs, s),
-    included in ``total``."""
+    each run with this check off. The answer stays that of the given start; its verdict becomes
+    the consensus's (``failed`` when the runs disagree) and its ``timings_s`` gain
+    ``far_move_starts`` (the extra runs, s), included in ``total``."""
     n_starts = config.schedule.far_move_starts
     checks = result.verdict.checks
     if (n_starts <= 1 or result.verdict.status is Status.FAILED
@@ -726,7 +731,7 @@ def _far_move_consensus(result: CalibrationResult, sequence: Sequence, config: C
         say = None if progress is None else (lambda text, k=k: progress(f"check start {k + 1}/{n_starts}: {text}"))
         runs.append(calibrate(sequence, replace(one_start, seed=config.seed + k), T0, say, start_uncertainty=start))
     extra = time.perf_counter() - t
-    best = consensus(runs)
+    best = consensus(runs, answer=0)  # the check changes the verdict, not the answer
     timings = {**best.timings_s, "far_move_starts": extra, "total": result.timings_s["total"] + extra}
     return replace(best, timings_s=timings)
 

@@ -91,16 +91,20 @@ def calibrate_starts(sequence: Sequence, config: CalibrationConfig, T_cam_lidar_
     return consensus(runs), runs
 
 
-def consensus(runs: list[CalibrationResult]) -> CalibrationResult:
-    """The medoid of ``runs``, carrying their spread in its verdict's checks (``multistart``);
-    ``failed`` (:attr:`~lsq_calib.findings.FindingKind.STARTS_DISAGREE`) when they disagree."""
+def consensus(runs: list[CalibrationResult], answer: int | None = None) -> CalibrationResult:
+    """Run ``answer`` of ``runs`` (default: the medoid), carrying their spread in its verdict's
+    checks (``multistart``: the spread, each run's status and its distance from the returned
+    one, deg and m); ``failed`` (:attr:`~lsq_calib.findings.FindingKind.STARTS_DISAGREE`) when
+    they disagree. A run that failed its own checks counts with the extrinsic it returned."""
     n_starts = len(runs)
     if n_starts == 1:
         return runs[0]
     s = spread(runs)
-    best = runs[s.consensus]
+    chosen = s.consensus if answer is None else answer
+    best = runs[chosen]
     figures = {"starts": n_starts, "spread_deg": s.max_rotation_deg, "spread_m": s.max_translation_m,
-               "consensus": s.consensus, "statuses": [r.verdict.status.value for r in runs]}
+               "consensus": chosen, "statuses": [r.verdict.status.value for r in runs],
+               "apart_deg": s.rotation_deg[chosen].tolist(), "apart_m": s.translation_m[chosen].tolist()}
     findings = list(best.findings)
     if not s.agree:
         findings.append(Finding(

@@ -16,7 +16,9 @@ A result is ``failed`` when the data show it is not to be trusted:
   0.19 m from the truth: one of the two terms is biased there and the joint answer is not to be
   trusted);
 * **starts disagree**: runs from several starts ended farther apart than :data:`AGREE_DEG` /
-  :data:`AGREE_M` (:mod:`lsq_calib.multistart`).
+  :data:`AGREE_M` (:mod:`lsq_calib.multistart`): the user's ``--starts``, or the two more starts
+  that check an answer lying beyond one basin from its start (:func:`beyond_basin`; a wrong
+  minimum passes every single-run check above).
 
 Otherwise it is ``poorly_constrained`` when a finding flags a direction
 (:data:`lsq_calib.findings.FLAGGING_KINDS`), else ``calibrated``.

@@ -153,8 +153,9 @@ def test_beyond_basin_at_the_measured_moves() -> None:
 
 def test_an_answer_beyond_the_basin_is_checked_by_more_starts(tiny_scene, monkeypatch) -> None:
     """Made to count every move as beyond the basin, a run on the tiny scene calibrates from two
-    more starts and returns their consensus (failed when they disagree); with the real basin its
-    1 deg / 5 cm move is not, and explicit multi-start runs never start more of their own."""
+    more starts: the answer stays its own, the verdict is their consensus (failed when they
+    disagree); with the real basin its 1 deg / 5 cm move is not beyond, and explicit multi-start
+    runs never start more of their own."""
     import lsq_calib.verdict as V
 
     seq, _ = tiny_scene
@@ -167,7 +168,9 @@ def test_an_answer_beyond_the_basin_is_checked_by_more_starts(tiny_scene, monkey
     monkeypatch.setattr(V, "BASIN_M", -1.0)
     checked = C.calibrate(seq, config, T_init, start_uncertainty=stated)
     figures = checked.verdict.checks["multistart"]
-    assert figures["starts"] == 3 and len(figures["statuses"]) == 3
+    assert figures["starts"] == 3 and len(figures["statuses"]) == 3 and figures["consensus"] == 0
+    np.testing.assert_array_equal(checked.T_cam_lidar, single.T_cam_lidar)  # the same run, deterministic
+    assert figures["apart_deg"][0] == 0.0 and max(figures["apart_deg"]) <= figures["spread_deg"] + 1e-12
     assert checked.timings_s["far_move_starts"] > 0 and checked.timings_s["total"] > checked.timings_s["far_move_starts"]
     disagree = any(f.kind == FindingKind.STARTS_DISAGREE for f in checked.findings)
     assert disagree == (figures["spread_deg"] > 0.5 or figures["spread_m"] > 0.1)
