@@ -710,8 +710,8 @@ def _far_move_consensus(result: CalibrationResult, sequence: Sequence, config: C
                         progress: ProgressCallback | None, start: StartUncertainty) -> CalibrationResult:
     """``result``, or the consensus of ``schedule.far_move_starts`` starts when its answer lies
     beyond one LM basin from its start (:func:`~lsq_calib.verdict.beyond_basin`) and nothing
-    failed it already: the start and draws around it (:func:`lsq_calib.multistart.start_extrinsics`),
-    each run with this check off. The answer stays that of the given start; its verdict becomes
+    failed it already: the start and draws around it (:func:`lsq_calib.multistart.start_extrinsics`,
+    each with :func:`~lsq_calib.multistart.draw_uncertainty`), each run with this check off. The answer stays that of the given start; its verdict becomes
     the consensus's (``failed`` when the runs disagree) and its ``timings_s`` gain
     ``far_move_starts`` (the extra runs, s), included in ``total``."""
     n_starts = config.schedule.far_move_starts
@@ -719,7 +719,7 @@ def _far_move_consensus(result: CalibrationResult, sequence: Sequence, config: C
     if (n_starts <= 1 or result.verdict.status is Status.FAILED
             or not beyond_basin(checks["moved_deg"], checks["moved_m"])):
         return result
-    from .multistart import consensus, start_extrinsics  # it builds on calibrate()
+    from .multistart import consensus, draw_uncertainty, start_extrinsics  # they build on calibrate()
 
     log.warning("the answer lies %.2f deg / %.3f m from the start, beyond one basin (%g deg / %g m): %d more starts "
                 "to check that it is the right minimum", checks["moved_deg"], checks["moved_m"], BASIN_DEG, BASIN_M,
@@ -729,7 +729,8 @@ def _far_move_consensus(result: CalibrationResult, sequence: Sequence, config: C
     runs = [result]
     for k, T0 in enumerate(start_extrinsics(result.T_cam_lidar_init, n_starts, start, config.seed)[1:], start=1):
         say = None if progress is None else (lambda text, k=k: progress(f"check start {k + 1}/{n_starts}: {text}"))
-        runs.append(calibrate(sequence, replace(one_start, seed=config.seed + k), T0, say, start_uncertainty=start))
+        runs.append(calibrate(sequence, replace(one_start, seed=config.seed + k), T0, say,
+                              start_uncertainty=draw_uncertainty(start)))
     extra = time.perf_counter() - t
     best = consensus(runs, answer=0)  # the check changes the verdict, not the answer
     timings = {**best.timings_s, "far_move_starts": extra, "total": result.timings_s["total"] + extra}

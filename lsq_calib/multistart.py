@@ -2,7 +2,9 @@
 measure their spread and take the consensus.
 
 The starts are the given one and ``n - 1`` draws at half the start's stated uncertainty around
-it (a start that is itself that far off stays within the stated bound). The consensus is the
+it. The truth lies within the stated uncertainty of the given start, so within 1.5 times it of
+a draw: each draw runs with that uncertainty (:func:`draw_uncertainty`), or its stage guard
+would undo the very move back to the truth. The consensus is the
 medoid: the result whose summed distance to the others is least. Runs that end farther apart
 than :data:`lsq_calib.verdict.AGREE_DEG` / ``AGREE_M`` disagree, and the consensus is then
 ``failed``: the data do not single out one extrinsic from where the user said the start lies.
@@ -60,6 +62,11 @@ def start_extrinsics(T_init: np.ndarray, n: int, start: StartUncertainty, seed: 
         perturb_extrinsic(T_init, 0.5 * start.rotation_deg, 0.5 * start.translation_m, rng) for _ in range(n - 1)]
 
 
+def draw_uncertainty(start: StartUncertainty) -> StartUncertainty:
+    """The uncertainty of a draw of :func:`start_extrinsics`: the start's plus the draw's own offset."""
+    return StartUncertainty(1.5 * start.rotation_deg, 1.5 * start.translation_m)
+
+
 def spread(results: list[CalibrationResult]) -> Spread:
     """Pairwise distances of the results' extrinsics and the medoid."""
     n = len(results)
@@ -87,7 +94,8 @@ def calibrate_starts(sequence: Sequence, config: CalibrationConfig, T_cam_lidar_
     for k, T0 in enumerate(start_extrinsics(T_cam_lidar_init, n_starts, start, config.seed)):
         log.info("start %d of %d", k + 1, n_starts)
         say = None if progress is None else (lambda text, k=k: progress(f"start {k + 1}/{n_starts}: {text}"))
-        runs.append(calibrate(sequence, replace(one_start, seed=config.seed + k), T0, say, start_uncertainty=start))
+        runs.append(calibrate(sequence, replace(one_start, seed=config.seed + k), T0, say,
+                              start_uncertainty=start if k == 0 else draw_uncertainty(start)))
     return consensus(runs), runs
 
 

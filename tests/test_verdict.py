@@ -96,6 +96,9 @@ def test_spread_and_consensus_of_starts() -> None:
     for T0 in starts[1:]:  # drawn at half the stated uncertainty
         d = calibration_error(T0, T)
         assert d.rotation_deg == pytest.approx(1.0) and d.translation_m == pytest.approx(0.1)
+    # the truth lies within 2 deg / 0.2 m of the start, so within 3 deg / 0.3 m of a draw
+    drawn = M.draw_uncertainty(StartUncertainty(2.0, 0.2))
+    assert (drawn.rotation_deg, drawn.translation_m) == pytest.approx((3.0, 0.3))
 
 
 def test_a_stage_that_walks_beyond_the_start_is_undone_and_fails_the_run(tiny_scene) -> None:
