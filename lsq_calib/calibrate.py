@@ -708,12 +708,13 @@ def calibrate(
 
 def _far_move_consensus(result: CalibrationResult, sequence: Sequence, config: CalibrationConfig,
                         progress: ProgressCallback | None, start: StartUncertainty) -> CalibrationResult:
-    """``result``, or the consensus of ``schedule.far_move_starts`` starts when its answer lies
-    beyond one LM basin from its start (:func:`~lsq_calib.verdict.beyond_basin`) and nothing
-    failed it already: the start and draws around it (:func:`lsq_calib.multistart.start_extrinsics`,
-    each with :func:`~lsq_calib.multistart.draw_uncertainty`), each run with this check off. The answer stays that of the given start; its verdict becomes
-    the consensus's (``failed`` when the runs disagree) and its ``timings_s`` gain
-    ``far_move_starts`` (the extra runs, s), included in ``total``."""
+    """``result``, or, when its answer lies beyond one LM basin from its start
+    (:func:`~lsq_calib.verdict.beyond_basin`) and nothing failed it already, ``result`` judged
+    with ``schedule.far_move_starts - 1`` more runs: draws around the start
+    (:func:`lsq_calib.multistart.start_extrinsics`, each with
+    :func:`~lsq_calib.multistart.draw_uncertainty`), this check off in each. The answer stays
+    ``result``'s; its verdict becomes the consensus's (``failed`` when the runs disagree) and its
+    ``timings_s`` gain ``far_move_starts`` (the extra runs, s), included in ``total``."""
     n_starts = config.schedule.far_move_starts
     checks = result.verdict.checks
     if (n_starts <= 1 or result.verdict.status is Status.FAILED
@@ -721,9 +722,9 @@ def _far_move_consensus(result: CalibrationResult, sequence: Sequence, config: C
         return result
     from .multistart import consensus, draw_uncertainty, start_extrinsics  # they build on calibrate()
 
-    log.warning("the answer lies %.2f deg / %.3f m from the start, beyond one basin (%g deg / %g m): %d more starts "
-                "to check that it is the right minimum", checks["moved_deg"], checks["moved_m"], BASIN_DEG, BASIN_M,
-                n_starts - 1)
+    log.warning("the answer lies %.2f deg / %.3f m from the start, beyond one basin (%g deg / %g m and the "
+                "estimate's slack): %d more starts to check that it is the right minimum", checks["moved_deg"],
+                checks["moved_m"], BASIN_DEG, BASIN_M, n_starts - 1)
     one_start = replace(config, schedule=replace(config.schedule, far_move_starts=1))
     t = time.perf_counter()
     runs = [result]

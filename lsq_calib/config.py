@@ -66,8 +66,8 @@ class ScheduleConfig:
         distance (:mod:`lsq_calib.search`; needs the edge term). 0: off.
     far_move_starts : when the answer lies farther from the start than one LM basin
         (:func:`lsq_calib.verdict.beyond_basin`), calibrate from this many starts in all (the
-        given one and draws around it, :mod:`lsq_calib.multistart`) and return their consensus,
-        ``failed`` when they disagree. 1: off (one start, whatever its move).
+        given one and draws around it, :mod:`lsq_calib.multistart`): the answer stays the given
+        start's, ``failed`` when the starts disagree. 1: off (one start, whatever its move).
     """
 
     pyramid_scales: tuple[float, ...] = (0.25, 0.5, 1.0)
