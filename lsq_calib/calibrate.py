@@ -710,9 +710,8 @@ def _far_move_consensus(result: CalibrationResult, sequence: Sequence, config: C
                         progress: ProgressCallback | None, start: StartUncertainty) -> CalibrationResult:
     """``result``, or, when its answer lies beyond one LM basin from its start
     (:func:`~lsq_calib.verdict.beyond_basin`) and nothing failed it already, ``result`` judged
-    with ``schedule.far_move_starts - 1`` more runs: draws around the start
-    (:func:`lsq_calib.multistart.start_extrinsics`, each with
-    :func:`~lsq_calib.multistart.draw_uncertainty`), this check off in each. The answer stays
+    with ``schedule.far_move_starts - 1`` more runs from draws around the start
+    (:func:`lsq_calib.multistart.drawn_runs`). The answer stays
     ``result``'s; its verdict becomes the consensus's (``failed`` when the runs disagree) and its
     ``timings_s`` gain ``far_move_starts`` (the extra runs, s), included in ``total``."""
     n_starts = config.schedule.far_move_starts
@@ -720,18 +719,13 @@ def _far_move_consensus(result: CalibrationResult, sequence: Sequence, config: C
     if (n_starts <= 1 or result.verdict.status is Status.FAILED
             or not beyond_basin(checks["moved_deg"], checks["moved_m"])):
         return result
-    from .multistart import consensus, draw_uncertainty, start_extrinsics  # they build on calibrate()
+    from .multistart import consensus, drawn_runs  # they build on calibrate()
 
     log.warning("the answer lies %.2f deg / %.3f m from the start, beyond one basin (%g deg / %g m and the "
                 "estimate's slack): %d more starts to check that it is the right minimum", checks["moved_deg"],
                 checks["moved_m"], BASIN_DEG, BASIN_M, n_starts - 1)
-    one_start = replace(config, schedule=replace(config.schedule, far_move_starts=1))
     t = time.perf_counter()
-    runs = [result]
-    for k, T0 in enumerate(start_extrinsics(result.T_cam_lidar_init, n_starts, start, config.seed)[1:], start=1):
-        say = None if progress is None else (lambda text, k=k: progress(f"check start {k + 1}/{n_starts}: {text}"))
-        runs.append(calibrate(sequence, replace(one_start, seed=config.seed + k), T0, say,
-                              start_uncertainty=draw_uncertainty(start)))
+    runs = [result] + drawn_runs(sequence, config, result.T_cam_lidar_init, n_starts, start, progress, "check start")
     extra = time.perf_counter() - t
     best = consensus(runs, answer=0)  # the check changes the verdict, not the answer
     timings = {**best.timings_s, "far_move_starts": extra, "total": result.timings_s["total"] + extra}

@@ -89,14 +89,30 @@ def calibrate_starts(sequence: Sequence, config: CalibrationConfig, T_cam_lidar_
     if not (isinstance(n_starts, int) and n_starts >= 1):
         raise ConfigError(f"--starts must be an integer >= 1, got {n_starts!r}")
     start = start_uncertainty or DEFAULT_START_UNCERTAINTY
-    one_start = replace(config, schedule=replace(config.schedule, far_move_starts=1))  # the starts are these
-    runs = []
-    for k, T0 in enumerate(start_extrinsics(T_cam_lidar_init, n_starts, start, config.seed)):
-        log.info("start %d of %d", k + 1, n_starts)
-        say = None if progress is None else (lambda text, k=k: progress(f"start {k + 1}/{n_starts}: {text}"))
-        runs.append(calibrate(sequence, replace(one_start, seed=config.seed + k), T0, say,
-                              start_uncertainty=start if k == 0 else draw_uncertainty(start)))
+    first = calibrate(sequence, replace(config, schedule=replace(config.schedule, far_move_starts=1)),
+                      T_cam_lidar_init, _labelled(progress, 1, n_starts, "start"), start_uncertainty=start)
+    runs = [first] + drawn_runs(sequence, config, T_cam_lidar_init, n_starts, start, progress)
     return consensus(runs), runs
+
+
+def drawn_runs(sequence: Sequence, config: CalibrationConfig, T_cam_lidar_init: np.ndarray, n_starts: int,
+               start: StartUncertainty, progress: Callable[[str], None] | None = None,
+               label: str = "start") -> list[CalibrationResult]:
+    """The runs from draws 2..``n_starts`` of :func:`start_extrinsics` (calibration seed
+    ``config.seed + k`` for draw k + 1, uncertainty :func:`draw_uncertainty`), the far-move
+    check off in each (these runs are that check)."""
+    one_start = replace(config, schedule=replace(config.schedule, far_move_starts=1))
+    runs = []
+    for k, T0 in enumerate(start_extrinsics(T_cam_lidar_init, n_starts, start, config.seed)[1:], start=1):
+        log.info("%s %d of %d", label, k + 1, n_starts)
+        runs.append(calibrate(sequence, replace(one_start, seed=config.seed + k), T0,
+                              _labelled(progress, k + 1, n_starts, label), start_uncertainty=draw_uncertainty(start)))
+    return runs
+
+
+def _labelled(progress: Callable[[str], None] | None, k: int, n: int, label: str) -> Callable[[str], None] | None:
+    """``progress`` with ``"<label> k/n: "`` before each text."""
+    return None if progress is None else (lambda text: progress(f"{label} {k}/{n}: {text}"))
 
 
 def consensus(runs: list[CalibrationResult], answer: int | None = None) -> CalibrationResult:
