@@ -89,8 +89,8 @@ def calibrate_starts(sequence: Sequence, config: CalibrationConfig, T_cam_lidar_
     if not (isinstance(n_starts, int) and n_starts >= 1):
         raise ConfigError(f"--starts must be an integer >= 1, got {n_starts!r}")
     start = start_uncertainty or DEFAULT_START_UNCERTAINTY
-    first = calibrate(sequence, replace(config, schedule=replace(config.schedule, far_move_starts=1)),
-                      T_cam_lidar_init, _labelled(progress, 1, n_starts, "start"), start_uncertainty=start)
+    first = calibrate(sequence, _one_start(config), T_cam_lidar_init, _labelled(progress, 1, n_starts, "start"),
+                      start_uncertainty=start)
     runs = [first] + drawn_runs(sequence, config, T_cam_lidar_init, n_starts, start, progress)
     return consensus(runs), runs
 
@@ -101,13 +101,18 @@ def drawn_runs(sequence: Sequence, config: CalibrationConfig, T_cam_lidar_init: 
     """The runs from draws 2..``n_starts`` of :func:`start_extrinsics` (calibration seed
     ``config.seed + k`` for draw k + 1, uncertainty :func:`draw_uncertainty`), the far-move
     check off in each (these runs are that check)."""
-    one_start = replace(config, schedule=replace(config.schedule, far_move_starts=1))
+    one_start = _one_start(config)
     runs = []
     for k, T0 in enumerate(start_extrinsics(T_cam_lidar_init, n_starts, start, config.seed)[1:], start=1):
         log.info("%s %d of %d", label, k + 1, n_starts)
         runs.append(calibrate(sequence, replace(one_start, seed=config.seed + k), T0,
                               _labelled(progress, k + 1, n_starts, label), start_uncertainty=draw_uncertainty(start)))
     return runs
+
+
+def _one_start(config: CalibrationConfig) -> CalibrationConfig:
+    """``config`` with the far-move check off: a run of a multi-start set is itself the check."""
+    return replace(config, schedule=replace(config.schedule, far_move_starts=1))
 
 
 def _labelled(progress: Callable[[str], None] | None, k: int, n: int, label: str) -> Callable[[str], None] | None:
