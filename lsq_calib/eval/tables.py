@@ -145,7 +145,7 @@ def _fraction(value: float, n: int) -> str:
 
 
 _STAT_HEADER = ("E_r [deg] mean (std)", "E_t [m] mean (std)", "E_r median", "E_r p90", "E_t median", "E_t p90",
-                "time median [s]", "converged", "success", "within 2 sigma", "failed")
+                "time median [s]", "converged", "success", "within 2 sigma", "raised")
 
 
 def _stat_cells(row: SummaryRow) -> list[str]:
@@ -205,8 +205,9 @@ def markdown_summary(rows: list[SummaryRow], records: list[RunRecord], config: E
     lines += [
         "Errors as in the paper: E_r the geodesic rotation angle (degrees), E_t the translation distance (metres) "
         "against the ground truth. mean (std) and the percentiles are over the runs that returned a result "
-        "(std: sample standard deviation, ddof 1; p90: 90th percentile, linear interpolation); a failed run "
-        "is counted under 'failed' and as neither converged nor successful. The Average row pools every run "
+        "(std: sample standard deviation, ddof 1; p90: 90th percentile, linear interpolation); a run that "
+        "raised (no result, `n_failed` in summary.csv) is counted under 'raised' and as neither converged nor "
+        "successful; a `failed` verdict is a result and is counted in the verdicts. The Average row pools every run "
         "of the table.",
         f"converged: the solver's own flag (the extrinsic update fell below its tolerance); success: "
         f"E_r <= {config.success_rotation_deg:g} deg and E_t <= {config.success_translation_m:g} m; "
