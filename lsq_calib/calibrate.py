@@ -88,6 +88,7 @@ from .verdict import (
     beyond_start,
     edges_worse,
     judge,
+    still_moving,
     terms_disagree,
 )
 
@@ -403,6 +404,9 @@ class RunState:
     last_image_result: SolveResult | None = None
     last_image_terms: list[Term] = field(default_factory=list)
     converged: bool = False
+    #: rounds run at the current level, and the extrinsic before and after its last round
+    rounds: int = 0
+    last_round: tuple[np.ndarray, np.ndarray] | None = None
     undone: list[Finding] = field(default_factory=list)
     depth_maps: DepthMaps = field(default_factory=DepthMaps)
 
@@ -507,7 +511,7 @@ def run_schedule(schedule: tuple[Level, ...], data: FrameData, state: RunState, 
     """Run every level's stages, round after round, until its tolerance or its round cap."""
     for level_spec in schedule:
         level = LevelData(data, level_spec)
-        state.converged = False
+        state.converged, state.rounds, state.last_round = False, 0, None
         fixed = level_terms(level, ctx.proxy, ctx.config, state.T_cam_lidar,
                             stage_rng(ctx.config.seed, level_spec.index, -1, -1))
         for rnd in range(level_spec.max_rounds):
@@ -516,6 +520,7 @@ def run_schedule(schedule: tuple[Level, ...], data: FrameData, state: RunState, 
                 run_stage(stage, index, level, fixed, state, ctx, rnd, say)
             if level_spec.tol_rotation_deg is None or level_spec.tol_translation_m is None:
                 break  # an edges-only level has no tolerance: it hands over to the next level
+            state.rounds, state.last_round = rnd + 1, (T_round, state.T_cam_lidar)
             dr, dt = _extrinsic_delta(T_round, state.T_cam_lidar)
             if dr < level_spec.tol_rotation_deg and dt < level_spec.tol_translation_m:
                 state.converged = True
@@ -696,7 +701,7 @@ def calibrate(
     timings["covariance"] = time.perf_counter() - t
     findings = ([edge_finding] if edge_finding else []) + state.undone + uncertainty.findings
     if not state.converged and state.records:
-        findings.append(_not_converged(state.records[-1], config))
+        findings += _unsettled(state, config, uncertainty.covariance)
     t = time.perf_counter()
     verdict = _verdict(data, T_init, state.T_cam_lidar, start, findings, schedule, config, uncertainty.covariance)
     timings["verdict"] = time.perf_counter() - t
@@ -881,17 +886,30 @@ def _covariance_groups(terms: list[Term], result: SolveResult) -> np.ndarray:
     return groups
 
 
-def _not_converged(last: StageRecord, config: CalibrationConfig) -> Finding:
+def _unsettled(state: RunState, config: CalibrationConfig, covariance: np.ndarray) -> list[Finding]:
+    """The findings of a run whose last level ended by its round cap: NOT_CONVERGED, and
+    STILL_MOVING when its last round moved the extrinsic beyond the answer's own covariance
+    (:func:`lsq_calib.verdict.still_moving`)."""
     s = config.schedule
-    # measured on the KITTI sample: settled runs moved 0.03-0.05 deg in their last round, the
-    # one that ran off along the optical axis 0.15 deg / 4 cm (rounds of 0.4-1.1 deg before)
-    return Finding(FindingKind.NOT_CONVERGED,
-                   f"the extrinsic still moved {last.delta_rotation_deg:.3f} deg / {100 * last.delta_translation_m:.1f} cm "
-                   f"in the last round (schedule.max_rounds={s.max_rounds}, tolerance {s.tol_rotation_deg:g} deg / "
-                   f"{100 * s.tol_translation_m:g} cm): not converged; a large last move means the run may have "
-                   "walked off (try another start)",
-                   {"last_round_deg": last.delta_rotation_deg, "last_round_m": last.delta_translation_m,
-                    "tol_rotation_deg": s.tol_rotation_deg, "tol_translation_m": s.tol_translation_m})
+    if state.last_round is None:  # the last level is edges-only: its last stage's move
+        moved_deg, moved_m = state.records[-1].delta_rotation_deg, state.records[-1].delta_translation_m
+        sigmas = float("nan")
+    else:
+        T_before, T_after = state.last_round
+        moved_deg, moved_m = _extrinsic_delta(T_before, T_after)
+        sigmas = _mahalanobis(se3_log(T_after @ se3_inverse(T_before)), covariance)
+    findings = [Finding(FindingKind.NOT_CONVERGED,
+                        f"the extrinsic still moved {moved_deg:.3f} deg / {100 * moved_m:.1f} cm in the last round "
+                        f"(schedule.max_rounds={s.max_rounds}, tolerance {s.tol_rotation_deg:g} deg / "
+                        f"{100 * s.tol_translation_m:g} cm): not converged; a large last move means the run may have "
+                        "walked off (try another start)",
+                        {"last_round_deg": moved_deg, "last_round_m": moved_m, "last_round_sigmas": sigmas,
+                         "tol_rotation_deg": s.tol_rotation_deg, "tol_translation_m": s.tol_translation_m})]
+    moving = still_moving(moved_deg, moved_m, sigmas, state.rounds)
+    if moving is not None:
+        log.warning("%s", moving.message)
+        findings.append(moving)
+    return findings
 
 
 def _result(sequence: Sequence, config: CalibrationConfig, state: RunState, proxy: GaussianProxy,

@@ -36,6 +36,10 @@ class FindingKind(str, Enum):
     TERMS_DISAGREE = "terms_disagree"
     #: runs from several starts ended apart; data: spread (deg, m), the agreement thresholds
     STARTS_DISAGREE = "starts_disagree"
+    #: the last level ended by its round cap while its last round still moved the extrinsic
+    #: farther than the answer's own covariance allows (the result fails); data: the move (deg,
+    #: m), its Mahalanobis length, the limit
+    STILL_MOVING = "still_moving"
 
 
 #: kinds that make a result poorly constrained (:mod:`lsq_calib.verdict`)

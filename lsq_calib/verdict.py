@@ -18,7 +18,10 @@ A result is ``failed`` when the data show it is not to be trusted:
 * **starts disagree**: runs from several starts ended farther apart than :data:`AGREE_DEG` /
   :data:`AGREE_M` (:mod:`lsq_calib.multistart`): the user's ``--starts``, or the two more starts
   that check an answer lying beyond one basin from its start (:func:`beyond_basin`; a wrong
-  minimum passes every single-run check above).
+  minimum passes every single-run check above);
+* **still moving**: the last level ended by its round cap and its last round moved the extrinsic
+  more than :data:`STILL_MOVING_SIGMAS` of the answer's own sigmas (Mahalanobis length): the
+  covariance describes the spread about a minimum the run has not reached (:func:`still_moving`).
 
 Otherwise it is ``poorly_constrained`` when a finding flags a direction
 (:data:`lsq_calib.findings.FLAGGING_KINDS`), else ``calibrated``.
@@ -45,6 +48,13 @@ AGREE_DEG, AGREE_M = 0.5, 0.1
 #: the edge term alone may move the answer this many of its own sigmas (Mahalanobis) before the
 #: two image terms count as disagreeing
 DISAGREE_SIGMAS = 3.0
+
+#: the last round of a run that ended by its round cap may move the extrinsic this many of the
+#: answer's own sigmas (Mahalanobis length) before the answer counts as unsettled. A run that
+#: converges linearly, each round's move a fraction q of the one before, still has about
+#: q / (1 - q) of its last move to go: at q = 0.5 as much again, so a last move beyond 2 sigma
+#: leaves the minimum it is heading for outside the answer's 2 sigma region.
+STILL_MOVING_SIGMAS = 2.0
 
 #: one LM basin on real data, deg and m: on the KITTI sample every start 2 deg / 0.2 m and
 #: 3 deg / 0.3 m off converged, while from 5 deg / 0.5 m two of three settled in wrong minima
@@ -142,7 +152,7 @@ class Verdict:
 
 #: finding kinds that make a result failed
 FAILING_KINDS = frozenset({FindingKind.WALKED_OFF, FindingKind.EDGES_WORSE, FindingKind.TERMS_DISAGREE,
-                           FindingKind.STARTS_DISAGREE})
+                           FindingKind.STARTS_DISAGREE, FindingKind.STILL_MOVING})
 
 
 def judge(findings: Iterable[Finding], checks: dict[str, Any]) -> Verdict:
@@ -165,6 +175,24 @@ def edges_worse(edge_init_px: float, edge_final_px: float) -> Finding | None:
                    f"the LiDAR depth edges lie farther from the image edges at the end than at the start "
                    f"({edge_init_px:.2f} -> {edge_final_px:.2f} px): the image terms pulled the extrinsic away",
                    {"edge_init_px": edge_init_px, "edge_final_px": edge_final_px})
+
+
+def still_moving(moved_deg: float, moved_m: float, sigmas: float, max_rounds: int) -> Finding | None:
+    """The STILL_MOVING finding when the last round of a level that ended by its round cap
+    (``max_rounds``) moved the extrinsic ``moved_deg`` / ``moved_m``, a Mahalanobis length
+    ``sigmas`` under the answer's covariance, beyond :data:`STILL_MOVING_SIGMAS`, else ``None``.
+    ``None`` too for one-round levels (their only round is the whole move from the level's
+    start, not a measure of convergence) and for an undetermined covariance (``sigmas`` not
+    finite: that is its own finding)."""
+    if max_rounds < 2 or not math.isfinite(sigmas) or sigmas <= STILL_MOVING_SIGMAS:
+        return None
+    return Finding(FindingKind.STILL_MOVING,
+                   f"the last of {max_rounds} rounds still moved the extrinsic {moved_deg:.3f} deg / "
+                   f"{100 * moved_m:.1f} cm, {sigmas:.1f} of the answer's own sigmas (limit {STILL_MOVING_SIGMAS:g}): "
+                   "the run has not settled and the answer's covariance does not describe it (raise "
+                   "schedule.max_rounds, or try another start)",
+                   {"moved_deg": moved_deg, "moved_m": moved_m, "sigmas": sigmas, "max_rounds": max_rounds,
+                    "limit_sigmas": STILL_MOVING_SIGMAS})
 
 
 def terms_disagree(moved_deg: float, moved_m: float, sigmas: float = float("inf"), message: str = ""

@@ -210,3 +210,40 @@ def test_cli_exits_6_for_a_run_that_walks_off_and_still_writes_its_files(tmp_pat
     result = json.loads((out / "result.json").read_text())
     assert code == 6 and result["status"] == "failed"
     assert any("beyond its stated uncertainty" in r for r in result["verdict"]["reasons"])
+
+
+def test_still_moving_beyond_two_of_its_own_sigmas_after_two_rounds() -> None:
+    from lsq_calib.verdict import STILL_MOVING_SIGMAS, still_moving
+
+    assert STILL_MOVING_SIGMAS == 2.0
+    moving = still_moving(0.06, 0.015, 8.0, 6)  # the KITTI-360 excerpt without edges: 1.5 cm a round, mm sigmas
+    assert moving is not None and moving.kind == FindingKind.STILL_MOVING and moving.data["sigmas"] == 8.0
+    assert "max_rounds" in moving.message and judge([moving], {}).status == Status.FAILED
+    assert still_moving(0.01, 0.001, 1.9, 3) is None  # within its own noise
+    assert still_moving(0.5, 0.05, 50.0, 1) is None  # one round: its move is the whole move from the start
+    assert still_moving(0.5, 0.05, float("inf"), 3) is None  # no covariance: a finding of its own
+
+
+def test_a_run_still_moving_at_its_round_cap_fails(tiny_scene, monkeypatch) -> None:
+    """The tiny scene over two rounds with tolerances no round can meet: it ends by its round cap
+    (NOT_CONVERGED, with the last round's move in sigmas); it fails with STILL_MOVING exactly when
+    that move exceeds the limit (0 here), and never with one round."""
+    import lsq_calib.verdict as V
+
+    seq, _ = tiny_scene
+    base = tiny_calibration_config()
+    config = replace(base, schedule=replace(base.schedule, max_rounds=2, tol_rotation_deg=1e-9, tol_translation_m=1e-12,
+                                            far_move_starts=1))
+    T_init = perturb_extrinsic(seq.T_cam_lidar_gt, 1.0, 0.05, np.random.default_rng(3))
+    stated = StartUncertainty(2.0, 0.2)
+    res = C.calibrate(seq, config, T_init, start_uncertainty=stated)
+    (unconverged,) = [f for f in res.findings if f.kind == FindingKind.NOT_CONVERGED]
+    sigmas = unconverged.data["last_round_sigmas"]
+    assert np.isfinite(sigmas) and sigmas > 0 and unconverged.data["last_round_deg"] > 0
+    assert any(f.kind == FindingKind.STILL_MOVING for f in res.findings) == (sigmas > V.STILL_MOVING_SIGMAS)
+    monkeypatch.setattr(V, "STILL_MOVING_SIGMAS", 0.0)
+    strict = C.calibrate(seq, config, T_init, start_uncertainty=stated)
+    assert strict.status == "failed" and any("rounds still moved" in r for r in strict.verdict.reasons)
+    one_round = replace(config, schedule=replace(config.schedule, max_rounds=1))
+    assert not any(f.kind == FindingKind.STILL_MOVING
+                   for f in C.calibrate(seq, one_round, T_init, start_uncertainty=stated).findings)
