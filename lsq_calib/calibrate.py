@@ -905,6 +905,8 @@ def _unsettled(state: RunState, config: CalibrationConfig, covariance: np.ndarra
                         "walked off (try another start)",
                         {"last_round_deg": moved_deg, "last_round_m": moved_m, "last_round_sigmas": sigmas,
                          "tol_rotation_deg": s.tol_rotation_deg, "tol_translation_m": s.tol_translation_m})]
+    log.info("not converged: the last round moved the extrinsic %.4f deg / %.4f m, %.2f sigma", moved_deg, moved_m,
+             sigmas)
     moving = still_moving(moved_deg, moved_m, sigmas, state.rounds)
     if moving is not None:
         log.warning("%s", moving.message)
