@@ -404,8 +404,7 @@ class RunState:
     last_image_result: SolveResult | None = None
     last_image_terms: list[Term] = field(default_factory=list)
     converged: bool = False
-    #: rounds run at the current level, and the extrinsic before and after its last round
-    rounds: int = 0
+    #: the extrinsic before and after the current level's last round
     last_round: tuple[np.ndarray, np.ndarray] | None = None
     undone: list[Finding] = field(default_factory=list)
     depth_maps: DepthMaps = field(default_factory=DepthMaps)
@@ -511,7 +510,7 @@ def run_schedule(schedule: tuple[Level, ...], data: FrameData, state: RunState, 
     """Run every level's stages, round after round, until its tolerance or its round cap."""
     for level_spec in schedule:
         level = LevelData(data, level_spec)
-        state.converged, state.rounds, state.last_round = False, 0, None
+        state.converged, state.last_round = False, None
         fixed = level_terms(level, ctx.proxy, ctx.config, state.T_cam_lidar,
                             stage_rng(ctx.config.seed, level_spec.index, -1, -1))
         for rnd in range(level_spec.max_rounds):
@@ -520,7 +519,7 @@ def run_schedule(schedule: tuple[Level, ...], data: FrameData, state: RunState, 
                 run_stage(stage, index, level, fixed, state, ctx, rnd, say)
             if level_spec.tol_rotation_deg is None or level_spec.tol_translation_m is None:
                 break  # an edges-only level has no tolerance: it hands over to the next level
-            state.rounds, state.last_round = rnd + 1, (T_round, state.T_cam_lidar)
+            state.last_round = (T_round, state.T_cam_lidar)
             dr, dt = _extrinsic_delta(T_round, state.T_cam_lidar)
             if dr < level_spec.tol_rotation_deg and dt < level_spec.tol_translation_m:
                 state.converged = True
@@ -701,7 +700,7 @@ def calibrate(
     timings["covariance"] = time.perf_counter() - t
     findings = ([edge_finding] if edge_finding else []) + state.undone + uncertainty.findings
     if not state.converged and state.records:
-        findings += _unsettled(state, config, uncertainty.covariance)
+        findings += _unsettled(state, schedule[-1].max_rounds, config, uncertainty.covariance)
     t = time.perf_counter()
     verdict = _verdict(data, T_init, state.T_cam_lidar, start, findings, schedule, config, uncertainty.covariance)
     timings["verdict"] = time.perf_counter() - t
@@ -886,9 +885,9 @@ def _covariance_groups(terms: list[Term], result: SolveResult) -> np.ndarray:
     return groups
 
 
-def _unsettled(state: RunState, config: CalibrationConfig, covariance: np.ndarray) -> list[Finding]:
-    """The findings of a run whose last level ended by its round cap: NOT_CONVERGED, and
-    STILL_MOVING when its last round moved the extrinsic beyond the answer's own covariance
+def _unsettled(state: RunState, rounds: int, config: CalibrationConfig, covariance: np.ndarray) -> list[Finding]:
+    """The findings of a run whose last level ended by its round cap (``rounds``): NOT_CONVERGED,
+    and STILL_MOVING when its last round moved the extrinsic beyond the answer's own covariance
     (:func:`lsq_calib.verdict.still_moving`)."""
     s = config.schedule
     if state.last_round is None:  # the last level is edges-only: its last stage's move
@@ -907,7 +906,7 @@ def _unsettled(state: RunState, config: CalibrationConfig, covariance: np.ndarra
                          "tol_rotation_deg": s.tol_rotation_deg, "tol_translation_m": s.tol_translation_m})]
     log.info("not converged: the last round moved the extrinsic %.4f deg / %.4f m, %.2f sigma", moved_deg, moved_m,
              sigmas)
-    moving = still_moving(moved_deg, moved_m, sigmas, state.rounds)
+    moving = still_moving(moved_deg, moved_m, sigmas, rounds)
     if moving is not None:
         log.warning("%s", moving.message)
         findings.append(moving)
