@@ -16,9 +16,12 @@ plus the image covariance itself (forward only, used for pixel footprints) and, 
 perturbation of ``T_cam_world`` (``T <- exp(xi) @ T``), evaluated at ``xi = 0``. The camera is a pinhole (distorted recordings are
 undistorted when read, :mod:`lsq_calib.lens`).
 
-The symbolic function is evaluated over all Gaussians at once with ``casadi.Function.map``
-(threaded); it can be JIT-compiled with the system C compiler (``jit=True``), with the
-casadi virtual machine as fallback when compilation fails.
+The symbolic function is evaluated over all Gaussians at once with ``casadi.Function.map``;
+it can be JIT-compiled with the system C compiler (``jit=True``), with the casadi virtual
+machine as fallback when compilation fails. Renders evaluate it at ``xi = 0``: a second pair of
+functions with ``xi = 0`` substituted before code generation (the derivatives are taken first)
+skips the pose exponential, a third of the instructions and of the time, with the same values
+to the last bit.
 """
 from __future__ import annotations
 
@@ -126,11 +129,15 @@ def _projection_expressions() -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]:
     return g, c, q, cov2d, dq
 
 
-@lru_cache(maxsize=4)
-def _base_functions(jit: bool) -> tuple[ca.Function, ca.Function, bool]:
+@lru_cache(maxsize=8)
+def _base_functions(jit: bool, at_zero_xi: bool = False) -> tuple[ca.Function, ca.Function, bool]:
     """Forward ``(g, c) -> (q, cov2d)`` and Jacobian ``(g, c) -> (q, cov2d, vec(dq))`` functions,
-    and whether they are compiled."""
+    and whether they are compiled. ``at_zero_xi``: the functions at ``xi = 0`` (the ``xi`` entries
+    of ``c`` are ignored; the Jacobian's pose columns are still those at ``xi = 0``)."""
     g, c, q, cov2d, dq = _projection_expressions()
+    if at_zero_xi:
+        xi, zero = c[12:18], ca.SX.zeros(6)
+        q, cov2d, dq = ca.substitute(q, xi, zero), ca.substitute(cov2d, xi, zero), ca.substitute(dq, xi, zero)
     dq_flat = ca.densify(ca.reshape(dq, N_OUT * N_DIFF, 1))  # column-major: index = row + 6 * col
     opts: dict = {}
     if jit:
@@ -141,13 +148,14 @@ def _base_functions(jit: bool) -> tuple[ca.Function, ca.Function, bool]:
         opts = {"jit": True, "compiler": "shell", "jit_name": "gauss_proj", "jit_temp_suffix": True, "jit_cleanup": False,
                 "jit_options": {"flags": ["-O2"], "verbose": False, "directory": str(tmp), "cleanup": False}}
     try:
-        f_fwd = ca.Function("gauss_proj", [g, c], [q, cov2d], opts)
-        f_jac = ca.Function("gauss_proj_jac", [g, c], [q, cov2d, dq_flat], opts)
+        suffix = "_xi0" if at_zero_xi else ""
+        f_fwd = ca.Function("gauss_proj" + suffix, [g, c], [q, cov2d], opts)
+        f_jac = ca.Function("gauss_proj_jac" + suffix, [g, c], [q, cov2d, dq_flat], opts)
         if jit:  # force compilation now, so a failure falls back here and not mid-render
             f_jac(np.zeros(N_GAUSS_IN), np.r_[np.eye(3).ravel(), np.zeros(9), 1, 1, 0, 0, 0.3])
     except Exception as exc:  # noqa: BLE001 - any compiler failure: use the VM
         log.warning("casadi JIT compilation failed (%s); using the casadi virtual machine", exc)
-        return _base_functions(False)
+        return _base_functions(False, at_zero_xi)
     return f_fwd, f_jac, jit
 
 
@@ -178,7 +186,9 @@ class ProjectionKernel:
     Parameters
     ----------
     jit : compile the kernel to C with the system compiler (falls back to the casadi VM).
-    n_threads : threads for the mapped evaluation (``"thread"`` map); 1 gives a serial map.
+    n_threads : threads for the mapped evaluation of the virtual machine (``"thread"`` map); compiled
+        code runs serially (measured: neither casadi's thread map nor Python threads, which the
+        casadi call does not release the GIL for, are faster); 1 gives a serial map.
     """
 
     def __init__(self, jit: bool = True, n_threads: int = 2) -> None:
@@ -186,27 +196,31 @@ class ProjectionKernel:
             raise ConfigError(f"n_threads must be >= 1, got {n_threads}")
         self.jit = jit
         self.n_threads = n_threads
-        self._f_fwd, self._f_jac, self.compiled = _base_functions(jit)
-        self._maps: dict[tuple[bool, int], ca.Function] = {}
+        f_fwd, f_jac, self.compiled = _base_functions(jit, True)  # the general pair is built when first asked for
+        self._base = {(False, True): f_fwd, (True, True): f_jac}
+        self._maps: dict[tuple[bool, bool, int], ca.Function] = {}
 
     #: Gaussians per mapped evaluation. casadi's ``map`` costs time linear in its size to build, so
     #: two fixed sizes are built once and inputs are padded to a multiple of the small one.
     CHUNK_LARGE = 4096
     CHUNK_SMALL = 128
 
-    def _mapped(self, jacobian: bool, n: int) -> ca.Function:
-        key = (jacobian, n)
+    def _mapped(self, jacobian: bool, at_zero_xi: bool, n: int) -> ca.Function:
+        key = (jacobian, at_zero_xi, n)
         f = self._maps.get(key)
         if f is None:
-            base = self._f_jac if jacobian else self._f_fwd
-            # Compiled code runs fastest serially (measured: threads give nothing over JIT);
-            # the virtual machine gains from a thread map.
+            if (jacobian, at_zero_xi) not in self._base:
+                f_fwd, f_jac, _ = _base_functions(self.compiled, at_zero_xi)
+                self._base[False, at_zero_xi], self._base[True, at_zero_xi] = f_fwd, f_jac
+            base = self._base[jacobian, at_zero_xi]
+            # the virtual machine gains from casadi's thread map, compiled code does not
             use_threads = self.n_threads > 1 and not self.compiled
             f = base.map(n, "thread", self.n_threads) if use_threads else base.map(n, "serial")
             self._maps[key] = f
         return f
 
-    def _evaluate(self, jacobian: bool, g: np.ndarray, cam: np.ndarray, outs: list[np.ndarray]) -> None:
+    def _evaluate(self, jacobian: bool, at_zero_xi: bool, g: np.ndarray, cam: np.ndarray,
+                  outs: list[np.ndarray]) -> None:
         """Evaluate over the rows of ``g`` (Gp, 9), Gp a multiple of CHUNK_SMALL, into ``outs``."""
         Gp = g.shape[0]
         n_cam = min(Gp, self.CHUNK_LARGE)
@@ -217,7 +231,7 @@ class ProjectionKernel:
             # evaluate into numpy memory: casadi's DM conversion of big outputs costs more than the kernel
             # casadi's generated stubs want an explicit byte size (the binding takes it from the
             # buffer), and numpy's stubs for Python < 3.12 do not declare the buffer protocol
-            buf, evaluate = self._mapped(jacobian, n).buffer()
+            buf, evaluate = self._mapped(jacobian, at_zero_xi, n).buffer()
             buf.set_arg(0, memoryview(g[off:off + n]))  # type: ignore[call-arg,arg-type]
             buf.set_arg(1, memoryview(c[:n]))  # type: ignore[call-arg,arg-type]
             for k, out in enumerate(outs):
@@ -275,7 +289,7 @@ class ProjectionKernel:
         if want_jacobians:
             jac_flat = np.empty((Gp, N_OUT * N_DIFF))
             outs.append(jac_flat)
-        self._evaluate(want_jacobians, g, cam, outs)
+        self._evaluate(want_jacobians, xi is None, g, cam, outs)
         q, cov2d = q[:G], cov2d[:G]
         jac = None
         if want_jacobians:

@@ -71,6 +71,22 @@ def test_kernel_jacobian_matches_finite_differences(rng):
     np.testing.assert_allclose(a.conic, b.conic, rtol=1e-9)
 
 
+@pytest.mark.parametrize("jit", [False, True])
+def test_zero_pose_perturbation_kernel_matches_the_general_one(rng, jit):
+    """Renders use the kernel with ``xi = 0`` substituted: the same values and Jacobians as the
+    general kernel evaluated at ``xi = 0``, pose columns included."""
+    T = se3_from_rt(so3_exp(np.array([0.4, -2.0, 0.7])), np.array([1.0, 2.0, -3.0]))
+    means, ls, rot = scene(rng, 300, T)
+    rot[0] = 0.0
+    k = ProjectionKernel(jit=jit)
+    at_zero = k.project(means, ls, rot, T, CAM, want_jacobians=True)
+    general = k.project(means, ls, rot, T, CAM, want_jacobians=True, xi=np.zeros(6))
+    for name in ("uv", "depth", "conic", "cov2d", "jacobian"):
+        np.testing.assert_allclose(getattr(at_zero, name), getattr(general, name), rtol=1e-13, atol=1e-13, err_msg=name)
+    forward = k.project(means, ls, rot, T, CAM)
+    np.testing.assert_array_equal(forward.conic, at_zero.conic)
+
+
 def test_chunked_evaluation_matches_small_calls(rng):
     """Inputs are padded and evaluated in fixed-size chunks: any size gives the same numbers."""
     T = se3_exp(np.array([0.2, 0.1, -0.3, 0.1, 0.2, -0.1]))
