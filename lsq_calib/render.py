@@ -44,6 +44,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
 
 import numba as nb
 import numpy as np
@@ -234,50 +235,57 @@ def _sample_lists(tile_start, tile_samples, tile_gstart, tile_gauss, px, py, gd)
     return start, gauss
 
 
+@nb.njit(cache=True, inline="always")
+def _pair_alpha(gd, i, x, y, alpha_max):
+    """``(a, clamped)``: opacity ``min(o_i G_i(x, y), alpha_max)`` of visible Gaussian ``i`` at pixel
+    ``(x, y)``, and whether the clamp was hit. The forward and the backward pass both call this, so
+    they see the same value to the last bit."""
+    dx = x - gd[i, 0]
+    dy = y - gd[i, 1]
+    a = gd[i, 5] * math.exp(-0.5 * (gd[i, 2] * dx * dx + 2.0 * gd[i, 3] * dx * dy + gd[i, 4] * dy * dy))
+    if a > alpha_max:
+        return alpha_max, True
+    return a, False
+
+
 @nb.njit(cache=True, parallel=True)
 def _composite(start, gauss, px, py, gd, feat, alpha_max, t_min):
     """Front-to-back compositing.
 
-    Returns ``out`` (P, C + 4): raw colour (C), depth, inverse depth, alpha, pairs used; and the
-    per-pair alpha after the clamp (negative where clamped; only the used pairs are written).
+    Returns raw colour (P, C), depth (P,), inverse depth (P,), alpha (P,) and the pairs used per
+    sample (P,) (the first ``n_used[p]`` of sample ``p``'s list, up to early termination).
     """
     n_s = px.size
     n_c = feat.shape[1]
-    out = np.empty((n_s, n_c + 4))
-    pair_a = np.empty(gauss.size)
+    col = np.zeros((n_s, n_c))
+    dep = np.empty(n_s)
+    idep = np.empty(n_s)
+    acc = np.empty(n_s)
+    n_used = np.empty(n_s, dtype=np.int64)
     for p in nb.prange(n_s):
         T = 1.0
         k_end = start[p]
         dsum = 0.0
         idsum = 0.0
-        for c in range(n_c):
-            out[p, c] = 0.0
         x = px[p]
         y = py[p]
         for k in range(start[p], start[p + 1]):
             i = gauss[k]
-            dx = x - gd[i, 0]
-            dy = y - gd[i, 1]
-            a = gd[i, 5] * math.exp(-0.5 * (gd[i, 2] * dx * dx + 2.0 * gd[i, 3] * dx * dy + gd[i, 4] * dy * dy))
-            if a > alpha_max:
-                a = alpha_max
-                pair_a[k] = -a
-            else:
-                pair_a[k] = a
+            a, _ = _pair_alpha(gd, i, x, y, alpha_max)
             w = T * a
             for c in range(n_c):
-                out[p, c] += w * feat[i, c]
+                col[p, c] += w * feat[i, c]
             dsum += w * gd[i, 6]
             idsum += w / gd[i, 6]
             T *= 1.0 - a
             k_end = k + 1
             if T < t_min:
                 break
-        out[p, n_c] = dsum
-        out[p, n_c + 1] = idsum
-        out[p, n_c + 2] = 1.0 - T
-        out[p, n_c + 3] = k_end - start[p]
-    return out, pair_a
+        dep[p] = dsum
+        idep[p] = idsum
+        acc[p] = 1.0 - T
+        n_used[p] = k_end - start[p]
+    return col, dep, idep, acc, n_used
 
 
 @nb.njit(cache=True, inline="always")
@@ -304,7 +312,7 @@ def _add_pose(pose, row, ga, gz, da, jq, i):
 
 @nb.njit(cache=True, parallel=True)
 def _backward(
-    start, gauss, n_used, pair_a, px, py, gd, feat, jq_used, jq_row, gid,
+    start, gauss, n_used, alpha_max, px, py, gd, feat, jq_used, jq_row, gid,
     col_raw, dep_out, idep_out, acc_out, gain,
     want, want_pose, geo_mask, off_geo, off_opac, off_col, off_exp, frame,
     ip_c, d_c, i_c, pose_c, ip_d, d_d, i_d, pose_d, ip_id, d_id, i_id, pose_id, ip_a, d_a, i_a, pose_a,
@@ -343,10 +351,7 @@ def _backward(
                 i = gauss[k]
                 r = jq_row[i]
                 g = gid[i]
-                a = pair_a[k]
-                clamped = a < 0.0
-                if clamped:
-                    a = -a
+                a, clamped = _pair_alpha(gd, i, px[p], py[p], alpha_max)
                 w = T * a
                 z = gd[i, 6]
                 inv1m = 1.0 / (1.0 - a)
@@ -483,6 +488,16 @@ def _precull(means, log_scales, opacity_logits, R, t, fx, fy, cx, cy, bounds, ne
     return keep, z_out
 
 
+def _depth_order(z: np.ndarray) -> np.ndarray:
+    """The stable ascending order of ``z`` (ties keep their index order). Quicksort, 3x faster than
+    numpy's stable sort here, gives the same order whenever no two depths are equal."""
+    order = np.argsort(z)
+    z_sorted = z[order]
+    if np.any(z_sorted[1:] == z_sorted[:-1]):
+        return np.argsort(z, kind="stable")
+    return order
+
+
 def _project_visible(proxy, camera: Camera, T_cam_world: np.ndarray, config: RenderConfig,
                      pixels: np.ndarray | None = None) -> _Visible:
     """Pre-cull in one pass (numba) against the image or the samples' bounding box, sort the
@@ -508,7 +523,7 @@ def _project_visible(proxy, camera: Camera, T_cam_world: np.ndarray, config: Ren
                        camera.cy, bounds, config.near, config.footprint_sigma, config.alpha_min,
                        3.0 * math.sqrt(config.dilation) + 1.0, sat, cell)
     ids = np.flatnonzero(keep)
-    ids = ids[np.argsort(z[ids], kind="stable")]
+    ids = ids[_depth_order(z[ids])]
     kernel = get_kernel(config.jit, config.n_threads)
     proj = kernel.project(proxy.means[ids], proxy.log_scales[ids], proxy.rotations[ids], T_cam_world, camera,
                           config.dilation, want_jacobians=False)
@@ -523,6 +538,16 @@ def _project_visible(proxy, camera: Camera, T_cam_world: np.ndarray, config: Ren
     gd[:, 6] = proj.depth
     gd[:, 7] = r2
     return _Visible(ids, proj.uv, proj.depth, proj.conic, proj.cov2d, opac, r2, gd)
+
+
+@lru_cache(maxsize=8)
+def _pixel_centres(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """Read-only (H*W,) u and v of every pixel centre, row-major (the full-image samples)."""
+    grid_v, grid_u = np.divmod(np.arange(width * height, dtype=np.int64), width)
+    u, v = grid_u.astype(float), grid_v.astype(float)
+    u.flags.writeable = False
+    v.flags.writeable = False
+    return u, v
 
 
 def _pair_lists(vis: _Visible, camera: Camera, px: np.ndarray | None, py: np.ndarray | None, config: RenderConfig):
@@ -541,8 +566,8 @@ def _pair_lists(vis: _Visible, camera: Camera, px: np.ndarray | None, py: np.nda
         v1 = np.where(ok, v1, -1)
         row_start, row_gauss = _bucket_rows(v0, v1, H)
         start, gauss = _grid_lists(row_start, row_gauss, vis.gd, W, H)
-        grid_v, grid_u = np.divmod(np.arange(W * H, dtype=np.int64), W)
-        return start, gauss, grid_u.astype(float), grid_v.astype(float)
+        grid_u, grid_v = _pixel_centres(W, H)
+        return start, gauss, grid_u, grid_v
     assert py is not None  # px and py are given together
     ts = float(config.tile_size)
     x0, y0 = px.min(), py.min()
@@ -583,7 +608,7 @@ class RenderPass:
     n_samples: int
     gain: float
     bias: float
-    state: tuple | None  # (vis, start, gauss, n_used, pair_a, px, py, feat, col_raw); None: nothing visible
+    state: tuple | None  # (vis, start, gauss, n_used, px, py, feat, col_raw); None: nothing visible
 
 
 def render(
@@ -675,14 +700,12 @@ def render_pass(proxy, camera: Camera, T_cam_world: np.ndarray, pixels: np.ndarr
     py = None if pixels is None else np.ascontiguousarray(pixels[:, 1])
     start, gauss, px, py = _pair_lists(vis, camera, px, py, config)
     feat = np.ascontiguousarray(proxy.colors[vis.ids], dtype=float)
-    packed, pair_a = _composite(start, gauss, px, py, vis.gd, feat, config.alpha_max, config.transmittance_min)
-    col_raw = np.ascontiguousarray(packed[:, :n_c])
-    dep, idep, acc = packed[:, n_c].copy(), packed[:, n_c + 1].copy(), packed[:, n_c + 2].copy()
-    n_used = packed[:, n_c + 3].astype(np.int64)
+    col_raw, dep, idep, acc, n_used = _composite(start, gauss, px, py, vis.gd, feat, config.alpha_max,
+                                                  config.transmittance_min)
     n_visible = int(_touched(gauss, vis.ids.size).sum())
     output = RenderOutput(col_raw * gain + bias, dep, idep, acc, int(gauss.size), int(n_used.sum()), n_visible)
     return RenderPass(output, T_cam_world, frame_index, n_s, gain, bias,
-                      (vis, start, gauss, n_used, pair_a, px, py, feat, col_raw))
+                      (vis, start, gauss, n_used, px, py, feat, col_raw))
 
 
 def render_jacobians(rendered: RenderPass, proxy, camera: Camera, config: RenderConfig = RenderConfig(),
@@ -695,8 +718,8 @@ def render_jacobians(rendered: RenderPass, proxy, camera: Camera, config: Render
         return _empty_output(proxy, rendered.n_samples, proxy.colors.shape[1], rendered.bias, True, blocks, outputs)
     if not outputs:
         return out
-    vis, start, gauss, n_used, pair_a, px, py, feat, col_raw = rendered.state
-    pose_j, param_j = _jacobians(proxy, camera, rendered.T_cam_world, config, vis, start, gauss, n_used, pair_a, px,
+    vis, start, gauss, n_used, px, py, feat, col_raw = rendered.state
+    pose_j, param_j = _jacobians(proxy, camera, rendered.T_cam_world, config, vis, start, gauss, n_used, px,
                                  py, feat, col_raw, out.depth, out.inv_depth, out.alpha, rendered.gain,
                                  rendered.frame_index, blocks, outputs)
     return replace(out, pose_jacobians=pose_j, param_jacobians=param_j)
@@ -715,7 +738,7 @@ def _empty_output(proxy, n_s, n_c, bias, want_jacobians, blocks, outputs) -> Ren
     return RenderOutput(np.full((n_s, n_c), bias), z, z.copy(), z.copy(), 0, 0, 0, pose_j, param_j)
 
 
-def _jacobians(proxy, camera, T_cam_world, config, vis, start, gauss, n_used, pair_a, px, py, feat,
+def _jacobians(proxy, camera, T_cam_world, config, vis, start, gauss, n_used, px, py, feat,
                col_raw, dep, idep, acc, gain, frame_index, blocks, outputs):
     n_s, n_c = px.size, feat.shape[1]
     slices = proxy.block_slices()
@@ -761,7 +784,7 @@ def _jacobians(proxy, camera, T_cam_world, config, vis, start, gauss, n_used, pa
     args = []
     for o_idx in range(4):
         args += [indptr[o_idx], data[o_idx], indices[o_idx], pose[o_idx]]
-    _backward(start, gauss, n_used, pair_a, px, py, vis.gd, feat, jq, jq_row,
+    _backward(start, gauss, n_used, config.alpha_max, px, py, vis.gd, feat, jq, jq_row,
               vis.ids.astype(np.int64), col_raw, dep, idep, acc, gain, want, want_pose, geo_mask, off_geo, off_opac,
               off_col, off_exp, -1 if frame_index is None else int(frame_index), *args)
     pose_j, param_j = {}, {}
