@@ -21,6 +21,15 @@ Run (minutes per run; the whole benchmark takes a few hours on 2 cores)::
     .venv/bin/python benchmarks/calibrate.py                                  # all five, 5 + 1 starts
     .venv/bin/python benchmarks/calibrate.py --dataset kitti360 --starts 2    # one dataset, 2 + 1
 
+Old against new in one run (``--against``): the machine's speed drifts by the hour, so a speed-up
+is only measured against a baseline timed in the same run. Check the baseline out beside this
+tree and pass it; each of ``--pairs`` starts (seeds ``--seed``, ``--seed`` + 1, ...; one 2 deg /
+0.2 m start each) then runs with both trees, alternately (new, old, old, new, ...), each run in a
+fresh process of ``python -m lsq_calib.eval``, and the medians and their ratio are printed::
+
+    git worktree add --detach /tmp/base <commit>
+    .venv/bin/python benchmarks/calibrate.py --dataset synthetic --against /tmp/base --pairs 3
+
 The samples are found at ``$LSQ_CALIB_KITTI_SAMPLE`` / ``$LSQ_CALIB_KITTI360_SAMPLE`` or beside
 the project in ``../shared/data``. The result folder (``--out``, default
 ``out/benchmark_calibrate``) is overwritten; each dataset's tables (``results.csv``,
@@ -31,8 +40,10 @@ verdict) and the time of its opening and odometry.
 from __future__ import annotations
 
 import argparse
+import csv
 import os
 import statistics
+import subprocess
 import sys
 import time
 from dataclasses import replace
@@ -164,6 +175,62 @@ def print_medians_and_targets(name: str, records: list[RunRecord]) -> list[bool]
     return outcomes
 
 
+def _eval_one_start(src: Path, spec: str, frames: str | None, seed: int, config: Path | None,
+                    out: Path) -> dict[str, str]:
+    """One 2 deg / 0.2 m start (seed ``seed``) with the code of the source tree ``src``, in a fresh
+    process of ``python -m lsq_calib.eval``; returns its row of ``results.csv``."""
+    cmd = [sys.executable, "-m", "lsq_calib.eval", "--dataset", spec, "--starts", "1", "--seed", str(seed),
+           "--perturb", "2,0.2", "--no-axis-aligned", "--out", str(out.resolve()), "--force"]
+    if frames:
+        cmd += ["--frames", frames]
+    if config is not None:
+        cmd += ["--config", str(config.resolve())]
+    env = dict(os.environ, PYTHONPATH=str(src.resolve()))
+    done = subprocess.run(cmd, cwd=src, env=env, capture_output=True, text=True)
+    rows = list(csv.DictReader((out / "results.csv").open())) if (out / "results.csv").is_file() else []
+    if done.returncode not in (0, 6) or not rows:  # 6: a run whose verdict is `failed` still has its row
+        tail = (done.stderr or done.stdout).strip().splitlines()[-1:] or ["no output"]
+        raise LsqCalibError(f"{src}: lsq_calib.eval exited {done.returncode}: {tail[0]}")
+    return rows[0]
+
+
+def run_against(args: argparse.Namespace) -> int:
+    """Alternate runs of this tree and the baseline tree ``args.against`` on the same starts; print
+    per pair and the medians, with the ratio new / old measured in this run."""
+    here = Path(__file__).resolve().parents[1]
+    trees = {"new": here, "old": args.against}
+    if not (args.against / "lsq_calib" / "__init__.py").is_file():
+        print(f"benchmark: {args.against}: not a source tree of lsq_calib (no lsq_calib/__init__.py)", file=sys.stderr)
+        return 2
+    print(f"load average at start (2-core machine): {os.getloadavg()}")
+    print(f"new: {here}; old: {args.against}; {args.pairs} pair(s) of runs per dataset, alternating")
+    for name in args.dataset or ["synthetic"]:
+        spec, frames = DATASETS[name]
+        spec = spec.format(kitti=args.kitti, kitti360=args.kitti360)
+        rows: dict[str, list[dict[str, str]]] = {"new": [], "old": []}
+        for i in range(args.pairs):
+            for label in (("new", "old") if i % 2 == 0 else ("old", "new")):
+                row = _eval_one_start(trees[label], spec, frames, args.seed + i, args.config,
+                                      args.out / name / label)
+                rows[label].append(row)
+                print(f"{name} seed {args.seed + i} {label}: {float(row['wall_time_s']):.1f} s, "
+                      f"E_r {float(row['E_r_deg']):.3f} deg, E_t {float(row['E_t_m']):.3f} m, {row['verdict']}",
+                      flush=True)
+        med = {k: {c: _median([float(r[c]) for r in v]) for c in ("wall_time_s", "E_r_deg", "E_t_m")}
+               for k, v in rows.items()}
+        pair_ratios = [float(n["wall_time_s"]) / float(o["wall_time_s"]) for n, o in zip(rows["new"], rows["old"])]
+        print(f"\n{name}: median time new {med['new']['wall_time_s']:.1f} s, old {med['old']['wall_time_s']:.1f} s: "
+              f"x{med['new']['wall_time_s'] / med['old']['wall_time_s']:.2f} (median of the pairs' ratios "
+              f"x{_median(pair_ratios):.2f}); median E_r {med['new']['E_r_deg']:.3f} vs {med['old']['E_r_deg']:.3f} deg, "
+              f"E_t {med['new']['E_t_m']:.4f} vs {med['old']['E_t_m']:.4f} m")
+        for phase in [c for c in rows["new"][0] if c.startswith("time_") and c in rows["old"][0]]:
+            new_s = _median([float(r[phase]) for r in rows["new"] if r[phase]])
+            old_s = _median([float(r[phase]) for r in rows["old"] if r[phase]])
+            print(f"  {phase[5:]:<24} new {new_s:7.1f} s  old {old_s:7.1f} s")
+    print(f"load average at end: {os.getloadavg()}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dataset", action="append", choices=list(DATASETS), default=None,
@@ -177,8 +244,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="seed of the random starts")
     ap.add_argument("--out", type=Path, default=Path("out/benchmark_calibrate"), help="result folder (overwritten)")
     ap.add_argument("-v", "--verbose", action="store_true", help="show the calibration log")
+    ap.add_argument("--against", type=Path, default=None,
+                    help="source tree of a baseline commit: time it against this tree, alternately, on the same "
+                         "starts (see above; default dataset: synthetic)")
+    ap.add_argument("--pairs", type=int, default=3, help="with --against: starts run by both trees (default 3)")
     args = ap.parse_args(argv)
     with command_logging(1 if args.verbose else 0):
+        if args.against is not None:
+            try:
+                return run_against(args)
+            except LsqCalibError as exc:
+                print(f"benchmark: error: {exc}", file=sys.stderr)
+                return 1
         return run_benchmark(args)
 
 
