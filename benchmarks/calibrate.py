@@ -25,7 +25,8 @@ Old against new in one run (``--against``): the machine's speed drifts by the ho
 is only measured against a baseline timed in the same run. Check the baseline out beside this
 tree and pass it; each of ``--pairs`` starts (seeds ``--seed``, ``--seed`` + 1, ...; one 2 deg /
 0.2 m start each) then runs with both trees, alternately (new, old, old, new, ...), each run in a
-fresh process of ``python -m lsq_calib.eval``, and the medians and their ratio are printed::
+fresh process of ``python -m lsq_calib.eval``, after one untimed run of each tree (numba compiles
+and caches its kernels in a tree's first run), and the medians and their ratio are printed::
 
     git worktree add --detach /tmp/base <commit>
     .venv/bin/python benchmarks/calibrate.py --dataset synthetic --against /tmp/base --pairs 3
@@ -208,6 +209,10 @@ def run_against(args: argparse.Namespace) -> int:
         spec, frames = DATASETS[name]
         spec = spec.format(kitti=args.kitti, kitti360=args.kitti360)
         rows: dict[str, list[dict[str, str]]] = {"new": [], "old": []}
+        if not args.no_warm_up:
+            for label in ("new", "old"):
+                row = _eval_one_start(trees[label], spec, frames, args.seed, args.config, args.out / name / label)
+                print(f"{name} warm-up {label} (untimed): {float(row['wall_time_s']):.1f} s", flush=True)
         for i in range(args.pairs):
             for label in (("new", "old") if i % 2 == 0 else ("old", "new")):
                 row = _eval_one_start(trees[label], spec, frames, args.seed + i, args.config,
@@ -248,6 +253,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="source tree of a baseline commit: time it against this tree, alternately, on the same "
                          "starts (see above; default dataset: synthetic)")
     ap.add_argument("--pairs", type=int, default=3, help="with --against: starts run by both trees (default 3)")
+    ap.add_argument("--no-warm-up", action="store_true",
+                    help="with --against: no untimed first run per tree (its numba cache is already warm)")
     args = ap.parse_args(argv)
     with command_logging(1 if args.verbose else 0):
         if args.against is not None:

@@ -525,8 +525,8 @@ def _project_visible(proxy, camera: Camera, T_cam_world: np.ndarray, config: Ren
     ids = np.flatnonzero(keep)
     ids = ids[_depth_order(z[ids])]
     kernel = get_kernel(config.jit, config.n_threads)
-    proj = kernel.project(proxy.means[ids], proxy.log_scales[ids], proxy.rotations[ids], T_cam_world, camera,
-                          config.dilation, want_jacobians=False)
+    proj = kernel.project(proxy.means, proxy.log_scales, proxy.rotations, T_cam_world, camera, config.dilation,
+                          want_jacobians=False, rows=ids)
     opac = _sigmoid(proxy.opacity_logits[ids])
     r2 = np.full(ids.size, config.footprint_sigma**2)
     if config.alpha_min > 0:
@@ -759,8 +759,8 @@ def _jacobians(proxy, camera, T_cam_world, config, vis, start, gauss, n_used, px
         if used_g.size:
             kernel = get_kernel(config.jit, config.n_threads)
             ids = vis.ids[used_g]
-            jq = kernel.project(proxy.means[ids], proxy.log_scales[ids], proxy.rotations[ids], T_cam_world, camera,
-                                config.dilation, want_jacobians=True).jacobian
+            jq = kernel.project(proxy.means, proxy.log_scales, proxy.rotations, T_cam_world, camera,
+                                config.dilation, want_jacobians=True, rows=ids).jacobian
     per_pair_geo = 3 * int(geo_mask.sum()) + (1 if off_opac >= 0 else 0)
     want = np.array([o in outputs for o in OUTPUTS])
     indptr, data, indices, pose = [], [], [], []

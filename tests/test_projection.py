@@ -87,6 +87,39 @@ def test_zero_pose_perturbation_kernel_matches_the_general_one(rng, jit):
     np.testing.assert_array_equal(forward.conic, at_zero.conic)
 
 
+def test_native_kernel_matches_casadi_evaluation_and_takes_rows(rng):
+    """The compiled C path (threads over row ranges) gives casadi's own values to the last bit,
+    for all Gaussians or a subset of rows in any order."""
+    T = se3_exp(np.array([0.2, 0.1, -0.3, 0.1, 0.2, -0.1]))
+    means, ls, rot = scene(rng, 2000, T)
+    native = ProjectionKernel(jit=True, n_threads=2)
+    if native._native is None:
+        pytest.skip("no C compiler: the native projection kernel is not built")
+    casadi_only = ProjectionKernel(jit=True, n_threads=1)
+    casadi_only._native = None
+    rows = rng.permutation(2000)[:777]
+    for want in (False, True):
+        a = native.project(means, ls, rot, T, CAM, want_jacobians=want, rows=rows)
+        b = casadi_only.project(means, ls, rot, T, CAM, want_jacobians=want, rows=rows)
+        c = casadi_only.project(means[rows], ls[rows], rot[rows], T, CAM, want_jacobians=want)
+        for name in ("uv", "depth", "conic", "cov2d") + (("jacobian",) if want else ()):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+            np.testing.assert_array_equal(getattr(b, name), getattr(c, name), err_msg=name)
+    empty = native.project(means, ls, rot, T, CAM, want_jacobians=True, rows=np.zeros(0, dtype=np.int64))
+    assert empty.uv.shape == (0, 2) and empty.jacobian.shape == (0, N_OUT, N_DIFF)
+    with pytest.raises(ConfigError, match="rows outside"):
+        native.project(means, ls, rot, T, CAM, rows=np.array([2000]))
+
+
+def test_native_kernel_falls_back_to_casadi_without_a_compiler(monkeypatch, caplog):
+    monkeypatch.setenv("CC", "/nonexistent/cc")
+    from lsq_calib import projection
+
+    with caplog.at_level("WARNING", logger="lsq_calib.projection"):
+        assert projection._native_kernel.__wrapped__() is None
+    assert "casadi's evaluator" in caplog.text
+
+
 def test_chunked_evaluation_matches_small_calls(rng):
     """Inputs are padded and evaluated in fixed-size chunks: any size gives the same numbers."""
     T = se3_exp(np.array([0.2, 0.1, -0.3, 0.1, 0.2, -0.1]))
