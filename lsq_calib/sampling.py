@@ -6,7 +6,8 @@
   into an inverse-depth image (dense-depth targets);
 * :func:`sample_dense_targets`: random valid pixels of such an image;
 * :func:`gradient_pixel_samples`: pixels drawn with probability growing with the image gradient;
-* :func:`sample_image` / :func:`sample_image_with_gradient`: bilinear interpolation.
+* :func:`sample_image` / :func:`sample_image_with_gradient`: bilinear interpolation (numba
+  kernels, one pass over the samples).
 
 Pixels are ``(u, v)`` with the origin at the centre of the top-left pixel; a pixel centre has
 integer coordinates. Depth is camera z in metres, inverse depth in 1/m.
@@ -14,7 +15,9 @@ integer coordinates. Depth is camera z in metres, inverse depth in 1/m.
 from __future__ import annotations
 
 import logging
+import math
 
+import numba as nb
 import numpy as np
 
 from .camera import Camera
@@ -199,6 +202,73 @@ def _inside_axes(shape: tuple[int, ...], pixels: np.ndarray) -> np.ndarray:
                             (pixels[:, 1] >= 0) & (pixels[:, 1] <= H - 1)])
 
 
+@nb.njit(cache=True, inline="always")
+def _cell(x, n):
+    """Clamped position ``min(max(x, 0), n - 1)``, its cell ``i`` (``0 <= i <= n - 2``) and the
+    fraction ``x - i``; and 1.0 where ``x`` lies in ``[0, n - 1]`` (0.0 outside)."""
+    xc = min(max(x, 0.0), n - 1.0)
+    i = min(int(math.floor(xc)), n - 2)
+    inside = 1.0 if (x >= 0.0 and x <= n - 1.0) else 0.0
+    return i, xc - i, inside
+
+
+@nb.njit(cache=True, inline="always")
+def _lerp(img, v0, u0, c, a, b):
+    i00 = float(img[v0, u0, c])
+    i01 = float(img[v0, u0 + 1, c])
+    i10 = float(img[v0 + 1, u0, c])
+    i11 = float(img[v0 + 1, u0 + 1, c])
+    return (1 - b) * ((1 - a) * i00 + a * i01) + b * ((1 - a) * i10 + a * i11)
+
+
+@nb.njit(cache=True, parallel=True)
+def _bilinear(img, px, py):
+    """(P, C) bilinear values of ``img`` (H, W, C) at ``(px, py)``, clamped to the border."""
+    H, W, C = img.shape
+    out = np.empty((px.size, C))
+    for p in nb.prange(px.size):
+        u0, a, _ = _cell(px[p], W)
+        v0, b, _ = _cell(py[p], H)
+        for c in range(C):
+            out[p, c] = _lerp(img, v0, u0, c, a, b)
+    return out
+
+
+@nb.njit(cache=True, parallel=True)
+def _bilinear_with_gradient(img, gu, gv, px, py):
+    """(P, C) values of ``img`` and (P, C, 2) values of ``(gu, gv)`` at ``(px, py)``, the gradient
+    component zero along an axis the position is clamped on."""
+    H, W, C = img.shape
+    values = np.empty((px.size, C))
+    grad = np.empty((px.size, C, 2))
+    for p in nb.prange(px.size):
+        u0, a, in_u = _cell(px[p], W)
+        v0, b, in_v = _cell(py[p], H)
+        for c in range(C):
+            values[p, c] = _lerp(img, v0, u0, c, a, b)
+            grad[p, c, 0] = _lerp(gu, v0, u0, c, a, b) * in_u
+            grad[p, c, 1] = _lerp(gv, v0, u0, c, a, b) * in_v
+    return values, grad
+
+
+def _sample_coordinates(shape: tuple[int, ...], pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Contiguous ``u`` (P,) and ``v`` (P,) of ``pixels`` (P, 2), checked finite and the image at least 2x2."""
+    if shape[0] < 2 or shape[1] < 2:
+        raise ConfigError(f"bilinear sampling needs an image of at least 2x2 pixels, got {shape[0]}x{shape[1]}")
+    pixels = np.asarray(pixels, dtype=float).reshape(-1, 2)
+    if np.isnan(pixels).any():
+        raise ConfigError("bilinear sampling at a NaN pixel position")
+    return np.ascontiguousarray(pixels[:, 0]), np.ascontiguousarray(pixels[:, 1])
+
+
+def _as_channels(image: np.ndarray) -> np.ndarray:
+    """(H, W, C) view of an (H, W) or (H, W, C) image."""
+    image = np.asarray(image)
+    if image.ndim not in (2, 3):
+        raise ConfigError(f"an image must be (H, W) or (H, W, C), got shape {image.shape}")
+    return image if image.ndim == 3 else image[:, :, None]
+
+
 def sample_image(image: np.ndarray, pixels: np.ndarray) -> np.ndarray:
     """Bilinear interpolation of an image at sub-pixel positions.
 
@@ -213,14 +283,9 @@ def sample_image(image: np.ndarray, pixels: np.ndarray) -> np.ndarray:
     (P,) or (P, C) float64 values.
     """
     image = np.asarray(image)
-    a, b, u0, v0 = _bilinear_setup(image.shape, pixels)
-    if image.ndim == 3:
-        a, b = a[:, None], b[:, None]
-    i00 = image[v0, u0].astype(float)
-    i01 = image[v0, u0 + 1].astype(float)
-    i10 = image[v0 + 1, u0].astype(float)
-    i11 = image[v0 + 1, u0 + 1].astype(float)
-    return (1 - b) * ((1 - a) * i00 + a * i01) + b * ((1 - a) * i10 + a * i11)
+    px, py = _sample_coordinates(image.shape, pixels)
+    values = _bilinear(_as_channels(image), px, py)
+    return values if image.ndim == 3 else values[:, 0]
 
 
 def sample_image_with_gradient(
@@ -248,7 +313,14 @@ def sample_image_with_gradient(
     gradient : (P, C, 2) ``d value / d (u, v)``, intensity per pixel.
     """
     image = np.asarray(image)
-    img = image if image.ndim == 3 else image[:, :, None]
+    img = _as_channels(image)
+    if grad_u is not None and grad_v is not None:
+        if np.shape(grad_u) != image.shape or np.shape(grad_v) != image.shape:
+            raise ConfigError("gradient images must have the image's shape")
+        px, py = _sample_coordinates(img.shape, pixels)
+        return _bilinear_with_gradient(img, _as_channels(grad_u), _as_channels(grad_v), px, py)
+    if grad_u is not None or grad_v is not None:
+        raise ConfigError("give both gradient images or neither")
     a, b, u0, v0 = _bilinear_setup(img.shape, pixels)
     a, b = a[:, None], b[:, None]
     i00 = img[v0, u0].astype(float)
@@ -256,14 +328,6 @@ def sample_image_with_gradient(
     i10 = img[v0 + 1, u0].astype(float)
     i11 = img[v0 + 1, u0 + 1].astype(float)
     values = (1 - b) * ((1 - a) * i00 + a * i01) + b * ((1 - a) * i10 + a * i11)
-    if grad_u is None and grad_v is None:
-        d_u = (1 - b) * (i01 - i00) + b * (i11 - i10)
-        d_v = (1 - a) * (i10 - i00) + a * (i11 - i01)
-    elif grad_u is not None and grad_v is not None:
-        if np.shape(grad_u) != image.shape or np.shape(grad_v) != image.shape:
-            raise ConfigError("gradient images must have the image's shape")
-        d_u = sample_image(grad_u, pixels).reshape(values.shape)
-        d_v = sample_image(grad_v, pixels).reshape(values.shape)
-    else:
-        raise ConfigError("give both gradient images or neither")
+    d_u = (1 - b) * (i01 - i00) + b * (i11 - i10)
+    d_v = (1 - a) * (i10 - i00) + a * (i11 - i01)
     return values, np.stack([d_u, d_v], axis=-1) * _inside_axes(img.shape, pixels)[:, None, :]

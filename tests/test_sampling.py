@@ -151,3 +151,44 @@ def test_gradient_is_zero_across_the_border_where_the_value_is_clamped(rng):
         assert np.all(grad[4] == 0) and np.all(grad[5] != 0)
     _, grad = sample_image_with_gradient(image, px)
     assert_gradient_matches_fd(image, px, grad)
+
+
+def _numpy_bilinear(image, pixels):
+    """Reference bilinear interpolation in plain numpy (border clamped)."""
+    H, W = image.shape[:2]
+    u = np.clip(pixels[:, 0], 0.0, W - 1.0)
+    v = np.clip(pixels[:, 1], 0.0, H - 1.0)
+    u0 = np.minimum(np.floor(u).astype(np.int64), W - 2)
+    v0 = np.minimum(np.floor(v).astype(np.int64), H - 2)
+    a, b = u - u0, v - v0
+    if image.ndim == 3:
+        a, b = a[:, None], b[:, None]
+    i00, i01 = image[v0, u0].astype(float), image[v0, u0 + 1].astype(float)
+    i10, i11 = image[v0 + 1, u0].astype(float), image[v0 + 1, u0 + 1].astype(float)
+    return (1 - b) * ((1 - a) * i00 + a * i01) + b * ((1 - a) * i10 + a * i11)
+
+
+@pytest.mark.parametrize("shape, dtype", [((40, 70), np.float64), ((40, 70, 3), np.float32), ((40, 70), np.uint8)])
+def test_bilinear_kernels_match_numpy_to_the_last_bit(rng, shape, dtype):
+    """The numba kernels give the plain numpy formula's values exactly, inside, on and beyond
+    the border, for 2-D and multi-channel images of any dtype."""
+    image = (rng.random(shape) * 255).astype(dtype)
+    gu, gv = rng.random(shape), rng.random(shape)
+    pixels = np.column_stack([rng.uniform(-3, shape[1] + 3, 500), rng.uniform(-3, shape[0] + 3, 500)])
+    pixels[:4] = [[0.0, 0.0], [shape[1] - 1, shape[0] - 1], [np.inf, 2.0], [-np.inf, -1e9]]
+    np.testing.assert_array_equal(sample_image(image, pixels), _numpy_bilinear(image, pixels))
+    values, grad = sample_image_with_gradient(image, pixels, gu, gv)
+    inside = np.column_stack([(pixels[:, 0] >= 0) & (pixels[:, 0] <= shape[1] - 1),
+                              (pixels[:, 1] >= 0) & (pixels[:, 1] <= shape[0] - 1)])
+    expected_grad = np.stack([_numpy_bilinear(gu, pixels), _numpy_bilinear(gv, pixels)], axis=-1)
+    expected_grad = expected_grad.reshape(len(pixels), -1, 2) * inside[:, None, :]
+    np.testing.assert_array_equal(values, _numpy_bilinear(image, pixels).reshape(len(pixels), -1))
+    np.testing.assert_array_equal(grad, expected_grad)
+
+
+def test_bilinear_sampling_rejects_nan_positions():
+    image = np.zeros((5, 5))
+    with pytest.raises(ConfigError, match="NaN"):
+        sample_image(image, np.array([[1.0, np.nan]]))
+    with pytest.raises(ConfigError, match="NaN"):
+        sample_image_with_gradient(image, np.array([[np.nan, 1.0]]), image, image)
