@@ -50,10 +50,14 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from lsq_calib.app import command_logging
-from lsq_calib.config_file import merge_config_file
-from lsq_calib.errors import LsqCalibError
-from lsq_calib.eval import EvalConfig, RunRecord, fmt, run_eval
+#: the environment as the user gave it (importing lsq_calib sets OMP_WAIT_POLICY unless set):
+#: the runs of ``--against`` get this one, so that either tree's own defaults apply
+USER_ENVIRONMENT = dict(os.environ)
+
+from lsq_calib.app import command_logging  # noqa: E402
+from lsq_calib.config_file import merge_config_file  # noqa: E402
+from lsq_calib.errors import LsqCalibError  # noqa: E402
+from lsq_calib.eval import EvalConfig, RunRecord, fmt, run_eval  # noqa: E402
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 DEFAULT_KITTI = os.environ.get("LSQ_CALIB_KITTI_SAMPLE", str(SHARED / "kitti_raw_2011_09_26_0060"))
@@ -186,7 +190,7 @@ def _eval_one_start(src: Path, spec: str, frames: str | None, seed: int, config:
         cmd += ["--frames", frames]
     if config is not None:
         cmd += ["--config", str(config.resolve())]
-    env = dict(os.environ, PYTHONPATH=str(src.resolve()))
+    env = dict(USER_ENVIRONMENT, PYTHONPATH=str(src.resolve()))
     done = subprocess.run(cmd, cwd=src, env=env, capture_output=True, text=True)
     rows = list(csv.DictReader((out / "results.csv").open())) if (out / "results.csv").is_file() else []
     if done.returncode not in (0, 6) or not rows:  # 6: a run whose verdict is `failed` still has its row
