@@ -135,17 +135,23 @@ def _projection_expressions() -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]:
     return g, c, q, cov2d, dq
 
 
-@lru_cache(maxsize=8)
-def _base_functions(jit: bool, at_zero_xi: bool = False) -> tuple[ca.Function, ca.Function, bool]:
-    """Forward ``(g, c) -> (q, cov2d)`` and Jacobian ``(g, c) -> (q, cov2d, vec(dq))`` functions,
-    and whether they are compiled. ``at_zero_xi``: the functions at ``xi = 0`` (the ``xi`` entries
-    of ``c`` are ignored; the Jacobian's pose columns are still those at ``xi = 0``)."""
+def _kernel_outputs(at_zero_xi: bool) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]:
+    """``(g, c, q, cov2d, dq_flat)``: the symbolic inputs, outputs and the flattened Jacobian,
+    ``dq_flat`` (90,) being ``dq`` (6, 15) row-major (the column-major vec of ``dq^T``).
+    ``at_zero_xi``: ``xi = 0`` substituted after differentiation (the ``xi`` entries of ``c`` are
+    then ignored; the Jacobian's pose columns are still those at ``xi = 0``)."""
     g, c, q, cov2d, dq = _projection_expressions()
     if at_zero_xi:
         xi, zero = c[12:18], ca.SX.zeros(6)
         q, cov2d, dq = ca.substitute(q, xi, zero), ca.substitute(cov2d, xi, zero), ca.substitute(dq, xi, zero)
-    # vec of dq^T (column-major) is dq (6, 15) row-major: index = 15 * row + col
-    dq_flat = ca.densify(ca.reshape(dq.T, N_OUT * N_DIFF, 1))
+    return g, c, q, cov2d, ca.densify(ca.reshape(dq.T, N_OUT * N_DIFF, 1))
+
+
+@lru_cache(maxsize=8)
+def _base_functions(jit: bool, at_zero_xi: bool = False) -> tuple[ca.Function, ca.Function, bool]:
+    """Forward ``(g, c) -> (q, cov2d)`` and Jacobian ``(g, c) -> (q, cov2d, dq_flat)`` functions
+    (:func:`_kernel_outputs`), and whether they are compiled."""
+    g, c, q, cov2d, dq_flat = _kernel_outputs(at_zero_xi)
     opts: dict = {}
     if jit:
         # casadi writes its C file and objects to the working directory unless told otherwise;
@@ -270,11 +276,9 @@ def _native_kernel() -> _NativeKernel | None:
     try:
         tmp = Path(tempfile.mkdtemp(prefix="lsq_calib_proj_"))
         atexit.register(shutil.rmtree, tmp, ignore_errors=True)
-        g, c, q, cov2d, dq = _projection_expressions()
-        xi, zero = c[12:18], ca.SX.zeros(6)
-        q, cov2d, dq = (ca.substitute(e, xi, zero) for e in (q, cov2d, dq))
+        g, c, q, cov2d, dq_flat = _kernel_outputs(at_zero_xi=True)
         functions = [ca.Function("lsq_proj_fwd", [g, c], [q, cov2d]),
-                     ca.Function("lsq_proj_jac", [g, c], [q, cov2d, ca.densify(ca.reshape(dq.T, N_OUT * N_DIFF, 1))])]
+                     ca.Function("lsq_proj_jac", [g, c], [q, cov2d, dq_flat])]
         gen = ca.CodeGenerator("lsq_proj.c", {"with_header": False})
         for f in functions:
             gen.add(f)
@@ -299,9 +303,10 @@ class ProjectionKernel:
     Parameters
     ----------
     jit : compile the kernel to C with the system compiler (falls back to the casadi VM).
-    n_threads : threads for the mapped evaluation of the virtual machine (``"thread"`` map); compiled
-        code runs serially (measured: neither casadi's thread map nor Python threads, which the
-        casadi call does not release the GIL for, are faster); 1 gives a serial map.
+    n_threads : threads over the Gaussians: Python threads over row ranges of the generated C
+        (``jit=True``), casadi's ``"thread"`` map for its virtual machine; casadi's own compiled
+        code runs serially (measured: neither its thread map nor Python threads, which its call
+        does not release the GIL for, are faster); 1 is serial.
     """
 
     def __init__(self, jit: bool = True, n_threads: int = 2) -> None:
@@ -310,8 +315,8 @@ class ProjectionKernel:
         self.jit = jit
         self.n_threads = n_threads
         self._native = _native_kernel() if jit else None
-        f_fwd, f_jac, self.compiled = _base_functions(jit, True)  # the general pair is built when first asked for
-        self._base = {(False, True): f_fwd, (True, True): f_jac}
+        # casadi's functions, built when first asked for: (jacobian, at_zero_xi) -> (function, compiled)
+        self._base: dict[tuple[bool, bool], tuple[ca.Function, bool]] = {}
         self._maps: dict[tuple[bool, bool, int], ca.Function] = {}
 
     #: Gaussians per mapped evaluation. casadi's ``map`` costs time linear in its size to build, so
@@ -324,11 +329,11 @@ class ProjectionKernel:
         f = self._maps.get(key)
         if f is None:
             if (jacobian, at_zero_xi) not in self._base:
-                f_fwd, f_jac, _ = _base_functions(self.compiled, at_zero_xi)
-                self._base[False, at_zero_xi], self._base[True, at_zero_xi] = f_fwd, f_jac
-            base = self._base[jacobian, at_zero_xi]
+                f_fwd, f_jac, compiled = _base_functions(self.jit, at_zero_xi)
+                self._base[False, at_zero_xi], self._base[True, at_zero_xi] = (f_fwd, compiled), (f_jac, compiled)
+            base, compiled = self._base[jacobian, at_zero_xi]
             # the virtual machine gains from casadi's thread map, compiled code does not
-            use_threads = self.n_threads > 1 and not self.compiled
+            use_threads = self.n_threads > 1 and not compiled
             f = base.map(n, "thread", self.n_threads) if use_threads else base.map(n, "serial")
             self._maps[key] = f
         return f
