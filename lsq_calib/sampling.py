@@ -182,10 +182,14 @@ def gradient_pixel_samples(
     return np.column_stack([u, v]).astype(float)
 
 
+def _check_bilinear_size(shape: tuple[int, ...]) -> None:
+    if shape[0] < 2 or shape[1] < 2:
+        raise ConfigError(f"bilinear sampling needs an image of at least 2x2 pixels, got {shape[0]}x{shape[1]}")
+
+
 def _bilinear_setup(shape: tuple[int, ...], pixels: np.ndarray):
     H, W = shape[0], shape[1]
-    if H < 2 or W < 2:
-        raise ConfigError(f"bilinear sampling needs an image of at least 2x2 pixels, got {H}x{W}")
+    _check_bilinear_size(shape)
     pixels = np.asarray(pixels, dtype=float).reshape(-1, 2)
     u = np.clip(pixels[:, 0], 0.0, W - 1.0)
     v = np.clip(pixels[:, 1], 0.0, H - 1.0)
@@ -204,8 +208,8 @@ def _inside_axes(shape: tuple[int, ...], pixels: np.ndarray) -> np.ndarray:
 
 @nb.njit(cache=True, inline="always")
 def _cell(x, n):
-    """Clamped position ``min(max(x, 0), n - 1)``, its cell ``i`` (``0 <= i <= n - 2``) and the
-    fraction ``x - i``; and 1.0 where ``x`` lies in ``[0, n - 1]`` (0.0 outside)."""
+    """Cell ``i`` (``0 <= i <= n - 2``) of the clamped position ``xc = min(max(x, 0), n - 1)``, the
+    fraction ``xc - i``, and 1.0 where ``x`` lies in ``[0, n - 1]`` (0.0 outside)."""
     xc = min(max(x, 0.0), n - 1.0)
     i = min(int(math.floor(xc)), n - 2)
     inside = 1.0 if (x >= 0.0 and x <= n - 1.0) else 0.0
@@ -252,9 +256,9 @@ def _bilinear_with_gradient(img, gu, gv, px, py):
 
 
 def _sample_coordinates(shape: tuple[int, ...], pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Contiguous ``u`` (P,) and ``v`` (P,) of ``pixels`` (P, 2), checked finite and the image at least 2x2."""
-    if shape[0] < 2 or shape[1] < 2:
-        raise ConfigError(f"bilinear sampling needs an image of at least 2x2 pixels, got {shape[0]}x{shape[1]}")
+    """Contiguous ``u`` (P,) and ``v`` (P,) of ``pixels`` (P, 2), checked free of NaN (infinities
+    clamp to the border), the image at least 2x2."""
+    _check_bilinear_size(shape)
     pixels = np.asarray(pixels, dtype=float).reshape(-1, 2)
     if np.isnan(pixels).any():
         raise ConfigError("bilinear sampling at a NaN pixel position")
