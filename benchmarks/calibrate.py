@@ -36,7 +36,8 @@ the project in ``../shared/data``. The result folder (``--out``, default
 ``out/benchmark_calibrate``) is overwritten; each dataset's tables (``results.csv``,
 ``summary.md``, ``summary.csv``) are those of ``python -m lsq_calib.eval``; each dataset also gets its
 median time per phase of ``calibrate()`` (proxy, data, geometry and image stages, covariance,
-verdict) and the time of its opening and odometry.
+verdict), of the run's pictures (those of ``lsq-calib run``, written to ``OUT/<dataset>/pictures/``;
+not part of a run's time) and the time of its opening and odometry.
 """
 from __future__ import annotations
 
@@ -117,12 +118,15 @@ def _median(values: list[float]) -> float:
 
 
 def print_phases(name: str, records: list[RunRecord], outside_runs_s: float) -> None:
-    """Median seconds per phase of ``calibrate()`` over the runs of one dataset, and the time the
-    dataset took outside its runs (opening it and the LiDAR odometry, once per dataset)."""
+    """Median seconds per phase of ``calibrate()`` over the runs of one dataset, of their pictures
+    (written after each run, not in its time), and the time the dataset took outside its runs
+    (opening it and the LiDAR odometry, once per dataset)."""
     phases = [dict(r.phase_s) for r in records if r.ok and r.phase_s]
-    names = list(dict.fromkeys(k for p in phases for k in p))
+    names = list(dict.fromkeys(k for p in phases for k in p if k != "pictures"))
     medians = ", ".join(f"{k} {fmt(_median([p[k] for p in phases if k in p]), 1)}" for k in names)
-    print(f"  time per phase (median s): {medians or 'none'}; dataset and odometry (once): {outside_runs_s:.1f} s")
+    pictures = [p["pictures"] for p in phases if "pictures" in p]
+    print(f"  time per phase (median s): {medians or 'none'}; pictures (after each run) "
+          f"{fmt(_median(pictures), 1) if pictures else 'none'}; dataset and odometry (once): {outside_runs_s:.1f} s")
 
 
 def print_baseline(name: str, records: list[RunRecord]) -> list[bool]:
@@ -283,13 +287,14 @@ def run_benchmark(args: argparse.Namespace) -> int:
         spec = spec.format(kitti=args.kitti, kitti360=args.kitti360)
         config = EvalConfig(datasets=(spec,), frames=frames, n_starts=args.starts, perturbations=((2.0, 0.2),),
                             axis_aligned=not args.no_axis_aligned, seed=args.seed, ablations=("full",),
-                            out=args.out / name, force=True)
+                            out=args.out / name, force=True, pictures=True)
         try:
             if args.config is not None:
                 config = replace(merge_config_file(config, args.config), out=args.out / name, force=True)
             t0 = time.perf_counter()
             records[name] = run_eval(config, progress=lambda text: print(text, flush=True))
-            outside[name] = time.perf_counter() - t0 - sum(r.wall_time_s for r in records[name])
+            outside[name] = time.perf_counter() - t0 - sum(r.wall_time_s + dict(r.phase_s).get("pictures", 0.0)
+                                                           for r in records[name])
         except LsqCalibError as exc:
             print(f"benchmark: {name}: error: {exc}", file=sys.stderr)
             records[name] = []

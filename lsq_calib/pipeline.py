@@ -368,7 +368,7 @@ def run(config: RunConfig, show_progress: bool = False,
     timings["calibration"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    pictures, edge_scores, cloud_stats = _write_pictures(sequence, T_init, result, out_dir, config, show_progress)
+    pictures, edge_scores, cloud_stats = write_pictures(sequence, T_init, result, out_dir, config, show_progress)
     timings["pictures"] = time.perf_counter() - t
 
     # phases in order, the calibration split into its own phases
@@ -436,8 +436,8 @@ def _calibrate(sequence: Sequence, calibration: CalibrationConfig, T_init: np.nd
         close()
 
 
-def _write_pictures(sequence: Sequence, T_init: np.ndarray, result: CalibrationResult, out_dir: Path,
-                    config: RunConfig, show_progress: bool) -> tuple[list[str], dict[str, float], dict[str, int]]:
+def write_pictures(sequence: Sequence, T_init: np.ndarray, result: CalibrationResult, out_dir: Path,
+                   config: RunConfig, show_progress: bool) -> tuple[list[str], dict[str, float], dict[str, int]]:
     """Overlays, edge views, proxy render, convergence plot and coloured cloud: (file names,
     edge distances, cloud statistics)."""
     frames = _evenly_spread(len(sequence), config.overlay_frames)

@@ -229,6 +229,20 @@ def test_main_with_config_file_prints_table_and_refuses_existing_folder(tmp_path
     assert len(err) == 1 and "not empty" in err[0] and err[0].startswith("lsq-calib eval: error:")
 
 
+def test_pictures_option_writes_the_run_pictures_and_times_them(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "out"
+    argv = ["--config", str(TINY), "--starts", "1", "--no-axis-aligned", "--perturb", "1,0.1", "--pictures",
+            "--out", str(out)]
+    assert E.main(argv) == 0, capsys.readouterr().err
+    (folder,) = (out / "pictures").iterdir()
+    assert folder.name == "synthetic_default_full_1_deg_0.1_m_1"
+    names = {p.name for p in folder.iterdir()}
+    assert "convergence.png" in names
+    assert all(any(n.startswith(kind) for n in names) for kind in ("overlay_final", "proxy_render", "cloud_colou"))
+    (row,) = read_csv(out / "results.csv")
+    assert float(row["time_pictures_s"]) > 0
+
+
 @pytest.mark.parametrize("argv, code", [
     (["--dataset", "nonsense:1"], 3),
     (["--dataset", "synthetic:no_such_preset"], 3),

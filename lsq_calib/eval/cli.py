@@ -83,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None, help="result folder (default: outputs/eval-<time>)")
     p.add_argument("--force", action="store_true",
                    help="allow writing into an existing, non-empty result folder (reuses its odometry cache)")
+    p.add_argument("--pictures", action="store_true",
+                   help="also write each run's pictures (those of 'lsq-calib run') into "
+                        "OUT/pictures/<dataset>_<ablation>_<start>/")
     p.add_argument("-v", "--verbose", action="count", default=0, help="show the log (-vv for debug)")
     return p
 
@@ -115,6 +118,7 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
         success_translation_m=success[1],
         out=args.out,
         force=args.force,
+        pictures=args.pictures,
     )
     if args.config is not None:
         config = merge_config_file(config, args.config)

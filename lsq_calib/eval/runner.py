@@ -31,10 +31,12 @@ _NAN3 = (math.nan, math.nan, math.nan)
 
 
 def run_once(sequence: Sequence, spec: DatasetSpec, ablation: str, start: Start, calibration: CalibrationConfig,
-             config: EvalConfig, pose_error: str | None = None) -> RunRecord:
+             config: EvalConfig, pose_error: str | None = None, pictures_dir: Path | None = None) -> RunRecord:
     """Calibrate ``sequence`` from ``start``; a :class:`LsqCalibError` becomes a failed record.
 
     With ``pose_error`` (the dataset's LiDAR odometry failed) nothing is run and the record says so.
+    With ``pictures_dir`` the run's pictures are written there (:func:`lsq_calib.pipeline.write_pictures`)
+    and timed as its ``pictures`` phase.
     """
     T_gt = np.asarray(sequence.T_cam_lidar_gt, float)
     init = calibration_error(start.T_cam_lidar, T_gt)
@@ -65,6 +67,9 @@ def run_once(sequence: Sequence, spec: DatasetSpec, ablation: str, start: Start,
         log.info("%s / %s / %s failed: %s: %s", dataset, ablation, start.label, type(exc).__name__, exc)
         return failed(f"{type(exc).__name__}: {exc}", time.perf_counter() - t0)
     wall = time.perf_counter() - t0
+    phases = tuple((k, float(v)) for k, v in result.timings_s.items())
+    if pictures_dir is not None:
+        phases += (("pictures", _write_pictures(sequence, start.T_cam_lidar, result, pictures_dir)),)
     err = calibration_error(result.T_cam_lidar, T_gt)
     std_t = tuple(float(v) for v in result.std_translation_m)
     std_r = tuple(float(v) for v in result.std_rotation_deg)
@@ -79,8 +84,18 @@ def run_once(sequence: Sequence, spec: DatasetSpec, ablation: str, start: Start,
         wall_time_s=wall, peak_rss_mib=peak_rss_mib(), n_gaussians=int(result.n_gaussians),
         warnings=tuple(result.warnings), T_cam_lidar=tuple(float(v) for v in np.ravel(result.T_cam_lidar)),
         verdict=result.status, verdict_reasons=tuple(result.verdict.reasons),
-        phase_s=tuple((k, float(v)) for k, v in result.timings_s.items()),
+        phase_s=phases,
     )
+
+
+def _write_pictures(sequence: Sequence, T_init: np.ndarray, result: CalibrationResult, out_dir: Path) -> float:
+    """Write the pictures of ``lsq-calib run`` (its default settings) into ``out_dir``; seconds taken."""
+    from ..pipeline import RunConfig, write_pictures
+
+    t0 = time.perf_counter()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_pictures(sequence, T_init, result, out_dir, RunConfig(), show_progress=False)
+    return time.perf_counter() - t0
 
 
 def open_spec(spec: DatasetSpec, config: EvalConfig) -> Sequence:
@@ -173,7 +188,11 @@ def run_eval(config: EvalConfig, progress: ProgressCallback | None = None) -> li
                 base = config.ablation_config(ablation)
                 for start in starts:
                     calibration = replace(base, seed=base.seed + start.index)
-                    record = run_once(sequence, spec, ablation, start, calibration, config, pose_error)
+                    pictures_dir = (out_dir / "pictures" / re.sub(r"[^A-Za-z0-9_.-]+", "_",
+                                                                   f"{spec.label}_{ablation}_{start.label}")
+                                    if config.pictures else None)
+                    record = run_once(sequence, spec, ablation, start, calibration, config, pose_error,
+                                      pictures_dir)
                     records.append(record)
                     write_results_csv(records, out_dir / "results.csv")
                     say(f"[{len(records)}/{total}] {progress_line(record)}")

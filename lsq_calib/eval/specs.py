@@ -135,6 +135,10 @@ class EvalConfig:
         below these (reported next to the solver's own converged flag).
     out : result folder (``None``: ``outputs/eval-<time>``, chosen by :func:`~lsq_calib.eval.run_eval`).
     force : allow writing into an existing, non-empty result folder.
+    pictures : also write each run's pictures, those of ``lsq-calib run`` (overlays before and after,
+        edge views, proxy render, convergence plot, coloured cloud), into
+        ``OUT/pictures/<dataset>_<ablation>_<start>/``; their time is the run's ``pictures`` phase
+        (not part of its run time).
     """
 
     datasets: tuple[str, ...] = ("synthetic:default",)
@@ -154,6 +158,7 @@ class EvalConfig:
     success_translation_m: float = 0.1
     out: Path | None = None
     force: bool = False
+    pictures: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "datasets", tuple(self.datasets))
