@@ -120,7 +120,12 @@ def open_spec(spec: DatasetSpec, config: EvalConfig) -> Sequence:
 
 def odometry_cache_path(out_dir: Path, spec: DatasetSpec) -> Path:
     """``OUT/odometry/<dataset label>.npz`` (labels are unique within an evaluation)."""
-    return out_dir / "odometry" / (re.sub(r"[^A-Za-z0-9_.-]+", "_", spec.label) + ".npz")
+    return out_dir / "odometry" / (_file_name(spec.label) + ".npz")
+
+
+def _file_name(text: str) -> str:
+    """``text`` with every run of characters other than letters, digits, ``_``, ``.``, ``-`` made one ``_``."""
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", text)
 
 
 def with_eval_poses(sequence: Sequence, config: EvalConfig, cache: Path) -> Sequence:
@@ -188,8 +193,7 @@ def run_eval(config: EvalConfig, progress: ProgressCallback | None = None) -> li
                 base = config.ablation_config(ablation)
                 for start in starts:
                     calibration = replace(base, seed=base.seed + start.index)
-                    pictures_dir = (out_dir / "pictures" / re.sub(r"[^A-Za-z0-9_.-]+", "_",
-                                                                   f"{spec.label}_{ablation}_{start.label}")
+                    pictures_dir = (out_dir / "pictures" / _file_name(f"{spec.label}_{ablation}_{start.label}")
                                     if config.pictures else None)
                     record = run_once(sequence, spec, ablation, start, calibration, config, pose_error,
                                       pictures_dir)
