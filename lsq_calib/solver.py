@@ -36,8 +36,9 @@ e.g. Triggs et al., "Bundle adjustment - a modern synthesis", section 6.1)::
     dx_o   = -H_oo^-1 (g_o + H_os dx_s)
 
 ``H_oo`` is factorised by :func:`factorize_spd`, which exploits diagonal and block-diagonal
-structure (found from the sparsity pattern) and otherwise uses sparse LU (SuperLU with a
-symmetric ordering) or Jacobi-preconditioned CG.
+structure (found from the sparsity pattern) and otherwise uses a supernodal sparse Cholesky
+(CHOLMOD, through the optional cvxopt), sparse LU (SuperLU with a symmetric ordering) or
+Jacobi-preconditioned CG.
 
 Stopping rules follow ``scipy.optimize.least_squares`` (``method="trf"``): ``gtol`` on
 ``||g||_inf``, ``ftol`` on ``dF < ftol F`` with ``ratio > 0.25``, ``xtol`` on
@@ -48,6 +49,7 @@ falls by less than a stated fraction.
 """
 from __future__ import annotations
 
+import importlib.util
 import logging
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -289,7 +291,7 @@ class SolverOptions:
         damped).
     min_step_quality : a step is accepted when the gain ratio exceeds this.
     linear_solver : ``"auto"`` (dense Cholesky for small systems, else structure-aware sparse),
-        ``"dense"``, ``"splu"`` or ``"cg"`` (Jacobi-preconditioned); applies to ``H_oo`` when
+        ``"dense"``, ``"cholmod"``, ``"splu"`` or ``"cg"`` (Jacobi-preconditioned); applies to ``H_oo`` when
         ``schur_block`` is set, else to the whole system. ``"cgnr"`` is matrix-free: CG on the
         normal equations with products ``Jw^T (Jw v)``, never forming ``H`` (for very many
         parameters coupled by overlapping residuals, e.g. Gaussian geometry; no ``schur_block``;
@@ -335,7 +337,7 @@ class SolverOptions:
     min_diagonal: float = 1e-6
     max_diagonal: float = 1e32
     min_step_quality: float = 1e-3
-    linear_solver: Literal["auto", "dense", "splu", "cg", "cgnr"] = "auto"
+    linear_solver: Literal["auto", "dense", "cholmod", "splu", "cg", "cgnr"] = "auto"
     dense_max_size: int = 500
     cg_rtol: float = 1e-10
     cg_maxiter: int | None = None
@@ -369,8 +371,8 @@ class SolverOptions:
             raise ConfigError(f"lambda_rule must be 'nielsen' or 'fixed', got {self.lambda_rule!r}")
         if self.damping not in ("marquardt", "levenberg"):
             raise ConfigError(f"damping must be 'marquardt' or 'levenberg', got {self.damping!r}")
-        if self.linear_solver not in ("auto", "dense", "splu", "cg", "cgnr"):
-            raise ConfigError(f"linear_solver must be auto, dense, splu, cg or cgnr, got {self.linear_solver!r}")
+        if self.linear_solver not in ("auto", "dense", "cholmod", "splu", "cg", "cgnr"):
+            raise ConfigError(f"linear_solver must be auto, dense, cholmod, splu, cg or cgnr, got {self.linear_solver!r}")
         if self.linear_solver == "cgnr" and self.schur_block is not None:
             raise ConfigError("linear_solver 'cgnr' (matrix-free) cannot be combined with schur_block")
         if not (0 < self.min_diagonal <= self.max_diagonal):
@@ -483,7 +485,7 @@ class SolveResult:
 # Linear algebra
 # --------------------------------------------------------------------------------------------
 SpdSolve: TypeAlias = Callable[[np.ndarray], np.ndarray]
-SpdMethod: TypeAlias = Literal["auto", "dense", "splu", "cg"]
+SpdMethod: TypeAlias = Literal["auto", "dense", "cholmod", "splu", "cg"]
 
 
 def _issparse(A: object) -> TypeGuard[sp.sparray | sp.spmatrix]:
@@ -543,18 +545,20 @@ def factorize_spd(
     method : ``"auto"``: dense Cholesky when ``A`` is dense; for sparse ``A`` a diagonal solve
         if it is diagonal, batched dense inverses if the sparsity graph's connected components
         are all at most ``block_diagonal_max`` large, else dense Cholesky up to
-        ``dense_max_size`` unknowns and sparse LU above. For ``"auto"`` and ``"splu"``, a few
+        ``dense_max_size`` unknowns and CHOLMOD's supernodal Cholesky above when cvxopt is
+        installed (:func:`cholmod_available`; about 3x faster than SuperLU on colours coupled by
+        shared pixels), SuperLU otherwise. For ``"auto"``, ``"cholmod"`` and ``"splu"``, a few
         dense rows (an "arrow", e.g. pose or exposure parameters seen by most residuals) are
         first eliminated by a Schur complement, so that the rest keeps its structure and the
         sparse ordering does not choke on them (kind ``"arrow+<inner kind>"``).
-    peel_dense_rows : allow that elimination. ``"dense"``,
+    peel_dense_rows : allow that elimination. ``"dense"``, ``"cholmod"``,
         ``"splu"`` and ``"cg"`` force a method.
 
     Returns
     -------
     solve : ``solve(B)`` for B (n,) or (n, r).
-    kind : which method was used (``"dense"``, ``"diagonal"``, ``"block_diagonal"``, ``"splu"``,
-        ``"cg"``).
+    kind : which method was used (``"dense"``, ``"diagonal"``, ``"block_diagonal"``, ``"cholmod"``,
+        ``"splu"``, ``"cg"``).
 
     Raises
     ------
@@ -570,12 +574,14 @@ def factorize_spd(
         structured = _structured_solver(A, block_diagonal_max, dense_max_size)
         if structured is not None:
             return structured
-    if method in ("auto", "splu") and peel_dense_rows:
+    if method in ("auto", "cholmod", "splu") and peel_dense_rows:
         dense_rows = _dense_rows(A, block_diagonal_max)
         if dense_rows is not None:
             return _arrow_solver(
                 A, dense_rows, method, block_diagonal_max=block_diagonal_max, dense_max_size=dense_max_size
             )
+    if method == "cholmod" or (method == "auto" and cholmod_available()):
+        return _cholmod_solver(A), "cholmod"
     try:
         lu = scipy.sparse.linalg.splu(
             A.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True}
@@ -583,6 +589,37 @@ def factorize_spd(
     except RuntimeError as exc:  # SuperLU reports exact singularity this way
         raise np.linalg.LinAlgError(str(exc)) from exc
     return lu.solve, "splu"
+
+
+def cholmod_available() -> bool:
+    """Whether cvxopt (CHOLMOD) is installed: ``pip install "lsq_calib[cholmod]"``. It is optional
+    because cvxopt is GPL-3 licensed; without it ``"auto"`` uses SuperLU."""
+    return importlib.util.find_spec("cvxopt") is not None
+
+
+def _cholmod_solver(A: sp.csr_array) -> SpdSolve:
+    """CHOLMOD's sparse Cholesky ``L L^T`` of the lower triangle (AMD ordering, supernodal)."""
+    if not cholmod_available():
+        raise ConfigError('the linear solver "cholmod" needs cvxopt: pip install "lsq_calib[cholmod]"')
+    from cvxopt import cholmod, matrix, spmatrix
+
+    n = A.shape[0]
+    upper = sp.triu(A, format="csr")  # A is symmetric: the rows of its upper triangle are the
+    upper.sort_indices()              # columns of its lower one, so (indices, row) are (i >= j, j)
+    row = np.repeat(np.arange(n, dtype=np.int64), np.diff(upper.indptr))
+    M = spmatrix(matrix(upper.data.astype(float)), matrix(upper.indices.astype(np.int64)), matrix(row), (n, n))
+    try:
+        factor = cholmod.symbolic(M, uplo="L")
+        cholmod.numeric(M, factor)
+    except ArithmeticError as exc:  # raised with the column at which the factorisation broke down
+        raise np.linalg.LinAlgError(f"not positive definite (CHOLMOD stopped at column {exc})") from exc
+
+    def cholmod_solve(B: np.ndarray) -> np.ndarray:
+        X = matrix(np.asarray(B, dtype=float).reshape(n, -1))
+        cholmod.solve(factor, X)
+        return np.array(X).reshape(B.shape)
+
+    return cholmod_solve
 
 
 def _dense_solver(A: np.ndarray | sp.sparray | sp.spmatrix) -> tuple[SpdSolve, str]:

@@ -34,6 +34,6 @@ if [ ! -f "$stamp" ] || [ setup.cfg -nt "$stamp" ] || [ pyproject.toml -nt "$sta
         || { [ -f constraints.txt ] && [ constraints.txt -nt "$stamp" ]; }; then
     echo "[setup] installing lsq_calib and its dependencies into .venv" >&2
     .venv/bin/python -m pip install -q --upgrade pip >/dev/null
-    .venv/bin/python -m pip install -q "${constraints[@]}" -e ".[test]"
+    .venv/bin/python -m pip install -q "${constraints[@]}" -e ".[test,cholmod]"
     touch "$stamp"
 fi

@@ -8,6 +8,7 @@ import pytest
 import scipy.sparse as sp
 from scipy.optimize import least_squares
 
+from lsq_calib import solver as solver_module
 from lsq_calib.errors import ConfigError, DivergedError
 from lsq_calib.geometry import is_rigid, se3_exp, se3_from_rt, se3_log, transform_points
 from lsq_calib.solver import (
@@ -18,6 +19,7 @@ from lsq_calib.solver import (
     ResidualBlock,
     SolverOptions,
     Term,
+    cholmod_available,
     factorize_spd,
     solve,
 )
@@ -352,14 +354,16 @@ def test_factorize_spd_picks_structure(rng: np.random.Generator) -> None:
     A_arrow_diag = sp.csr_array(sp.diags_array(np.r_[d, np.full(4, 50.0)]) + sp.csr_array(E + E.T))
     B = rng.standard_normal((n, 4))
     B_arrow = rng.standard_normal((n + 4, 3))
-    for A, kind in [(A_arrow, "arrow+splu"), (A_arrow_bd, "arrow+block_diagonal"), (A_arrow_diag, "arrow+diagonal")]:
+    general = "cholmod" if cholmod_available() else "splu"
+    for A, kind in [(A_arrow, f"arrow+{general}"), (A_arrow_bd, "arrow+block_diagonal"), (A_arrow_diag, "arrow+diagonal")]:
         solve_fn, got = factorize_spd(A, "auto", dense_max_size=10)
         assert got == kind
         np.testing.assert_allclose(A @ solve_fn(B_arrow), B_arrow, atol=1e-8)
     cases = [
         (sp.diags_array(d, format="csr"), "auto", "diagonal"),
         (A_perm, "auto", "block_diagonal"),
-        (A_general, "auto", "splu"),
+        (A_general, "auto", general),
+        (A_general, "splu", "splu"),
         (A_general, "cg", "cg"),
         (A_general, "dense", "dense"),
     ]
@@ -372,6 +376,28 @@ def test_factorize_spd_picks_structure(rng: np.random.Generator) -> None:
         np.testing.assert_allclose(A @ x1, B[:, 0], atol=1e-8)
     with pytest.raises(np.linalg.LinAlgError):
         factorize_spd(sp.diags_array(np.r_[1.0, 0.0, 2.0], format="csr"), "auto", dense_max_size=0)
+
+
+@pytest.mark.skipif(not cholmod_available(), reason="cvxopt (the optional CHOLMOD solver) is not installed")
+def test_cholmod_solves_like_splu_and_reports_indefinite_matrices(rng: np.random.Generator,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    n = 400
+    M = sp.random_array((n, n), density=0.01, random_state=3)
+    A = sp.csr_array(M @ M.T + sp.eye_array(n))
+    B = rng.standard_normal((n, 3))
+    solve_cholmod, kind = factorize_spd(A, "cholmod")
+    assert kind == "cholmod"
+    solve_splu, _ = factorize_spd(A, "splu")
+    np.testing.assert_allclose(solve_cholmod(B), solve_splu(B), rtol=1e-9, atol=1e-12)
+    assert solve_cholmod(B[:, 0]).shape == (n,)
+    indefinite = sp.csr_array(A - 2.0 * sp.eye_array(n) * float(A.diagonal().max()))
+    with pytest.raises(np.linalg.LinAlgError, match="not positive definite"):
+        factorize_spd(indefinite, "cholmod")
+    # without cvxopt, "auto" falls back to SuperLU and a forced "cholmod" says what to install
+    monkeypatch.setattr(solver_module.importlib.util, "find_spec", lambda name, *a: None)
+    assert factorize_spd(A, "auto", dense_max_size=10)[1] == "splu"
+    with pytest.raises(ConfigError, match="cvxopt"):
+        factorize_spd(A, "cholmod")
 
 
 # ---------------------------------------------------------------------------------------------
