@@ -170,7 +170,8 @@ def print_medians_and_targets(name: str, records: list[RunRecord]) -> list[bool]
     if all_calibrated:
         met = e_r <= max_r and e_t <= max_t
         outcomes.append(met)
-        print(f"  target: median E_r <= {max_r} deg and E_t <= {max_t} m: {verdict(met)}")
+        print(f"  target: median E_r <= {max_r} deg and E_t <= {max_t} m: {verdict(met)} "
+              f"(median {e_r:.4f} deg, {e_t:.5f} m)")
     if name == "kitti":
         met = e_r <= KITTI_BEFORE_E_R_DEG and e_t <= KITTI_BEFORE_E_T_M
         outcomes.append(met)
