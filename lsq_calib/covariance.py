@@ -40,7 +40,7 @@ import scipy.linalg
 import scipy.sparse as sp
 
 from lsq_calib.errors import ConfigError, DegenerateError
-from lsq_calib.solver import NormalEquations, SolveResult, factorize_spd
+from lsq_calib.solver import NormalEquations, SolveResult, SpdMethod, factorize_spd
 
 logger = logging.getLogger(__name__)
 
@@ -122,7 +122,7 @@ def marginal_covariance(
     keep: slice | Sequence[int] | np.ndarray,
     *,
     scale: float = 1.0,
-    method: Literal["auto", "dense", "cholmod", "splu", "cg"] = "auto",
+    method: SpdMethod = "auto",
     rcond: float = 1e-14,
 ) -> np.ndarray:
     """Covariance of the parameters ``keep`` with all others marginalised.
@@ -192,7 +192,7 @@ def sandwich_covariance(
     group_ids: np.ndarray | None = None,
     *,
     small_sample: bool = True,
-    method: Literal["auto", "dense", "cholmod", "splu", "cg"] = "auto",
+    method: SpdMethod = "auto",
     rcond: float = 1e-14,
 ) -> np.ndarray:
     """Cluster-robust covariance ``[H^-1 (sum_g s_g s_g^T) H^-1]_kk`` of the parameters ``keep``.
@@ -342,7 +342,7 @@ def block_covariance(
     method: Literal["plain", "sandwich"] = "plain",
     variance: Literal["classic", "mad", "none"] = "classic",
     group_ids: np.ndarray | None = None,
-    linear_solver: Literal["auto", "dense", "cholmod", "splu", "cg"] = "auto",
+    linear_solver: SpdMethod = "auto",
 ) -> CovarianceEstimate:
     """Covariance of ``block`` at the solution in ``result`` (other optimised blocks marginalised).
 

@@ -373,6 +373,8 @@ class SolverOptions:
             raise ConfigError(f"damping must be 'marquardt' or 'levenberg', got {self.damping!r}")
         if self.linear_solver not in ("auto", "dense", "cholmod", "splu", "cg", "cgnr"):
             raise ConfigError(f"linear_solver must be auto, dense, cholmod, splu, cg or cgnr, got {self.linear_solver!r}")
+        if self.linear_solver == "cholmod" and not cholmod_available():
+            raise ConfigError('linear_solver "cholmod" needs cvxopt: pip install "lsq_calib[cholmod]"')
         if self.linear_solver == "cgnr" and self.schur_block is not None:
             raise ConfigError("linear_solver 'cgnr' (matrix-free) cannot be combined with schur_block")
         if not (0 < self.min_diagonal <= self.max_diagonal):

@@ -394,10 +394,12 @@ def test_cholmod_solves_like_splu_and_reports_indefinite_matrices(rng: np.random
     with pytest.raises(np.linalg.LinAlgError, match="not positive definite"):
         factorize_spd(indefinite, "cholmod")
     # without cvxopt, "auto" falls back to SuperLU and a forced "cholmod" says what to install
-    monkeypatch.setattr(solver_module.importlib.util, "find_spec", lambda name, *a: None)
+    monkeypatch.setattr(solver_module, "cholmod_available", lambda: False)
     assert factorize_spd(A, "auto", dense_max_size=10)[1] == "splu"
     with pytest.raises(ConfigError, match="cvxopt"):
         factorize_spd(A, "cholmod")
+    with pytest.raises(ConfigError, match="cvxopt"):
+        SolverOptions(linear_solver="cholmod").validate()
 
 
 # ---------------------------------------------------------------------------------------------
