@@ -62,8 +62,9 @@ class ScheduleConfig:
         every term per round (the paper's "Base").
     joint_iterations : LM iterations of one joint stage (``decoupled=False``).
     coarse_search_step_deg : before the LM stages, turn the start to the best rotation of a grid
-        of this step (degrees) over the start's stated uncertainty, scored by the truncated edge
-        distance (:mod:`lsq_calib.search`; needs the edge term). 0: off.
+        of this step (degrees) over the start's stated uncertainty, and finer grids around its
+        best, scored by the edge evidence above chance (:mod:`lsq_calib.search`; needs the edge
+        term). 0: off.
     far_move_starts : when the answer lies farther from the start than one LM basin
         (:func:`lsq_calib.verdict.beyond_basin`), calibrate from this many starts in all (the
         given one and draws around it, :mod:`lsq_calib.multistart`): the answer stays the given

@@ -16,7 +16,7 @@ from lsq_calib.errors import ConfigError
 from lsq_calib.features import lidar_edge_points, structure_edges
 from lsq_calib.geometry import so3_exp
 from lsq_calib.metrics import calibration_error
-from lsq_calib.search import MAX_CANDIDATES, _grid, coarse_rotation_search
+from lsq_calib.search import MAX_CANDIDATES, REFINEMENTS, _grid, coarse_rotation_search, evidence_field
 from lsq_calib.verdict import StartUncertainty
 
 
@@ -52,11 +52,23 @@ def test_nothing_better_keeps_the_start_and_the_grid_is_capped(scene) -> None:
     blank = {t: (pts, np.zeros_like(img)) for t, (pts, img) in edges.items()}  # no image edge anywhere
     res = coarse_rotation_search(seq.camera, seq.T_cam_lidar_gt, blank, StartUncertainty(2.0, 0.1), 1.0)
     assert np.array_equal(res.T_cam_lidar, seq.T_cam_lidar_gt) and res.turned_deg == 0.0
-    assert res.score_start == res.score_best == 1.0  # every point at the truncation
+    assert res.score_start == res.score_best == 0.0  # empty image: chance everywhere
     wide = coarse_rotation_search(seq.camera, seq.T_cam_lidar_gt, blank, StartUncertainty(30.0, 1.0), 1.0)
-    assert wide.n_candidates <= MAX_CANDIDATES + 9 ** 3  # the step widened instead
+    assert wide.n_candidates <= MAX_CANDIDATES + REFINEMENTS * 9 ** 3  # the step widened instead
     grid = _grid(2.0, 1.0)
     assert grid.shape == (125, 3, 3) and any(np.allclose(R, np.eye(3)) for R in grid)
+
+
+def test_the_evidence_is_below_chance_only_on_isolated_edges() -> None:
+    edges = np.zeros((120, 200), dtype=bool)
+    edges[:, 40] = True  # one isolated vertical edge
+    edges[::2, 120:180] = True  # dense texture: an edge every other row
+    field = evidence_field(edges, 3.0)
+    assert field[60, 40] < -0.6  # on the isolated edge: far below what a point nearby would score
+    assert abs(field[60, 150]) < 0.1  # in the texture: edges everywhere, no evidence either way
+    assert abs(field[60, 90]) < 0.05  # empty image between them: chance
+    # the plain truncated score would put a point in the texture as low as one on the edge
+    assert field[60, 150] > field[60, 40] + 0.5
 
 
 def test_calibrate_runs_the_search_unless_turned_off(scene) -> None:
