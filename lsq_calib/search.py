@@ -140,8 +140,13 @@ def coarse_rotation_search(camera: Camera, T_cam_lidar: np.ndarray, edges: dict[
     per_side = (int(MAX_CANDIDATES ** (1 / 3) + 1e-9) - 1) // 2  # ticks on each side of 0 at most
     step = max(step_deg, half / per_side)
 
+    fields_by_tau: dict[float, np.ndarray] = {}  # the finer grids often share the 3 px tau
+
     def scorer(tau_px: float):
-        fields = np.ascontiguousarray(np.stack([evidence_field(image_edges, tau_px) for _, image_edges in edges.values()]))
+        if tau_px not in fields_by_tau:
+            fields_by_tau[tau_px] = np.ascontiguousarray(
+                np.stack([evidence_field(image_edges, tau_px) for _, image_edges in edges.values()]))
+        fields = fields_by_tau[tau_px]
         return lambda rotations: _scores(rotations, p_cam, frame_of, fields, camera.fx, camera.fy, camera.cx, camera.cy)
 
     best, width, n_candidates = np.eye(3), half, 0
