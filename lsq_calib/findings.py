@@ -42,8 +42,10 @@ class FindingKind(str, Enum):
     STILL_MOVING = "still_moving"
 
 
-#: kinds that make a result poorly constrained (:mod:`lsq_calib.verdict`)
-FLAGGING_KINDS: frozenset[FindingKind] = frozenset({FindingKind.UNOBSERVED_DIRECTION, FindingKind.POORLY_CONSTRAINED})
+#: kinds that make a result poorly constrained (:mod:`lsq_calib.verdict`); an undetermined
+#: covariance is one: nothing then shows that any direction is constrained
+FLAGGING_KINDS: frozenset[FindingKind] = frozenset({FindingKind.UNOBSERVED_DIRECTION, FindingKind.POORLY_CONSTRAINED,
+                                                   FindingKind.NO_COVARIANCE})
 
 @dataclass(frozen=True)
 class Finding:

@@ -23,8 +23,9 @@ A result is ``failed`` when the data show it is not to be trusted:
   more than :data:`STILL_MOVING_SIGMAS` of the answer's own sigmas (Mahalanobis length): the
   covariance describes the spread about a minimum the run has not reached (:func:`still_moving`).
 
-Otherwise it is ``poorly_constrained`` when a finding flags a direction
-(:data:`lsq_calib.findings.FLAGGING_KINDS`), else ``calibrated``.
+Otherwise it is ``poorly_constrained`` when a finding flags a direction, or the covariance could
+not be determined at all (:data:`lsq_calib.findings.FLAGGING_KINDS`; e.g. the rendered
+photometric term, with more colours than pixel samples), else ``calibrated``.
 """
 from __future__ import annotations
 

@@ -395,8 +395,8 @@ _REAL_RESULT: dict = {}
 
 @pytest.mark.parametrize("kinds, code, status", [
     ((), 0, "calibrated"),
-    ((FindingKind.EDGE_TERM_OFF, FindingKind.NOT_CONVERGED, FindingKind.NO_COVARIANCE, FindingKind.STAGE_UNDONE), 0,
-     "calibrated"),
+    ((FindingKind.EDGE_TERM_OFF, FindingKind.NOT_CONVERGED, FindingKind.STAGE_UNDONE), 0, "calibrated"),
+    ((FindingKind.NO_COVARIANCE,), 4, "poorly_constrained"),
     ((FindingKind.NOT_CONVERGED, FindingKind.UNOBSERVED_DIRECTION), 4, "poorly_constrained"),
     ((FindingKind.POORLY_CONSTRAINED, FindingKind.UNOBSERVED_DIRECTION), 4, "poorly_constrained"),
     ((FindingKind.UNOBSERVED_DIRECTION, FindingKind.WALKED_OFF), 6, "failed"),
