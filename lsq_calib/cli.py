@@ -6,8 +6,8 @@
 
 Exit codes: 0 success, 1 other lsq_calib error, 2 bad input file/folder, 3 bad option or
 configuration, 4 degenerate data, or a ``poorly_constrained`` result (a direction the data leave
-unobserved or poorly constrained, or no covariance at all; the result files are written first), 5 optimisation diverged,
-6 a ``failed`` result (:mod:`lsq_calib.verdict`; files written first), 130 interrupted.
+unobserved or poorly constrained, or no covariance at all; the result files are written first),
+5 optimisation diverged, 6 a ``failed`` result (:mod:`lsq_calib.verdict`; files written first), 130 interrupted.
 """
 from __future__ import annotations
 
@@ -27,8 +27,8 @@ if TYPE_CHECKING:
 EXIT_CODES_HELP = (
     "exit codes: 0 calibrated, 1 other error, 2 bad input file or folder, 3 bad option, "
     "4 degenerate data, or a poorly_constrained result: an unobserved or poorly constrained "
-    "direction, or no covariance (the result files are written first), 5 diverged, 6 a failed result: the run walked "
-    "off, the edges ended worse than they started, the edge term alone moves the answer away, or the "
+    "direction, or no covariance (the result files are written first), 5 diverged, "
+    "6 a failed result: the run walked off, the edges ended worse than they started, the edge term alone moves the answer away, or the "
     "starts disagree (files written first), "
     "130 interrupted. "
     "The evaluation harness: lsq-calib eval --help; many jobs on Dask: lsq-calib batch --help; "

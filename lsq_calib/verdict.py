@@ -25,7 +25,8 @@ A result is ``failed`` when the data show it is not to be trusted:
 
 Otherwise it is ``poorly_constrained`` when a finding flags a direction, or the covariance could
 not be determined at all (:data:`lsq_calib.findings.FLAGGING_KINDS`; e.g. the rendered
-photometric term, with more colours than pixel samples), else ``calibrated``.
+photometric term, whose colours seen by few sampled pixels leave the information singular), else
+``calibrated``.
 """
 from __future__ import annotations
 
